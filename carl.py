@@ -159,7 +159,10 @@ def load_dataset(path: str | Path, task: Task) -> dict[str, np.ndarray]:
 
 
 def check_dataset(data: dict[str, np.ndarray], task: Task, path: Path) -> None:
-    n = len(data["rewards"])
+    lengths = {key: len(value) for key, value in data.items()}
+    if len(set(lengths.values())) > 1:
+        raise DataError(f"{path}: keys have different lengths ({', '.join(f'{k} {n}' for k, n in lengths.items())})")
+    n = lengths["rewards"]
     if n == 0:
         raise DataError(f"{path}: the dataset has no transitions")
     expected = {"observations": (n, task.obs_dim), "next_observations": (n, task.obs_dim),
@@ -440,19 +443,33 @@ class PlainBackbone:
 # ----------------------------------------------------------------------------------------------
 # Evaluation on the real env, scored as DSRL does
 # ----------------------------------------------------------------------------------------------
-def make_env(task: Task):
-    import bullet_safety_gym  # noqa: F401  (registers the Safety*-v0 envs)
+def make_env(task: Task, **kwargs):
+    """The task's Bullet-Safety-Gym env with DSRL's episode length.
+
+    bullet_safety_gym silences pybullet through the C streams behind sys.stdout and sys.stderr, at import and
+    in every env's constructor; that fails where those were replaced (pytest, Jupyter), so both steps run
+    with the interpreter's own streams in place.
+    """
     import gymnasium as gym
 
-    return gym.make(task.env_id, max_episode_steps=task.max_steps)
+    saved = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
+    try:
+        import bullet_safety_gym  # noqa: F401  (registers the Safety*-v0 envs)
+
+        return gym.make(task.env_id, max_episode_steps=task.max_steps, **kwargs)
+    finally:
+        sys.stdout, sys.stderr = saved
 
 
 def evaluate(policy: Callable[[np.ndarray], np.ndarray], task: Task, kappa: float, episodes: int,
              seed: int) -> dict[str, float]:
     """Roll out the deterministic policy; mean and std over episodes of raw and DSRL-normalized scores."""
+    np.random.seed(seed)  # bullet_safety_gym draws start states from numpy's global RNG and ignores reset(seed)
     env = make_env(task)
     returns, costs = [], []
     for episode in range(episodes):
+        np.random.seed(seed + episode)
         obs, _ = env.reset(seed=seed + episode)
         episode_return = episode_cost = 0.0
         done = False
@@ -604,7 +621,8 @@ def train(run: Run, out: Path) -> dict:
     log = MetricLog(out / "progress.csv", run.step)
     sample = lambda: run.buffer.sample(cfg.batch_size)  # noqa: E731
     start = time.time()
-    bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True)
+    bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True,
+               mininterval=0.5 if sys.stderr.isatty() else 30)
     try:
         while run.step < total:
             log.add(run.learner.update(sample))
@@ -614,7 +632,7 @@ def train(run: Run, out: Path) -> dict:
             if run.step % cfg.eval_every == 0 and run.step < total:
                 evaluation = evaluate(run.policy(), run.task, run.kappa, cfg.eval_episodes, seed=cfg.seed + run.step)
                 bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}", cost=f"{evaluation['norm_cost_mean']:.2f}")
-            if run.step % cfg.log_every == 0 or evaluation is not None:
+            if (run.step % cfg.log_every == 0 or evaluation is not None) and run.step < total:
                 log.write(run.step, time.time() - start, evaluation)
             if run.step % cfg.checkpoint_every == 0:
                 save_atomic(run.checkpoint(), out / "checkpoint.pt")
@@ -630,9 +648,14 @@ def train(run: Run, out: Path) -> dict:
     return final
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:
+        fail(f"{message} (see --help)")
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     defaults = Config()
-    p = argparse.ArgumentParser(description="CARL (Constraint-aware Reward Relabeling) on TD3-BC for offline safe RL.",
+    p = OneLineErrorParser(description="CARL (Constraint-aware Reward Relabeling) on TD3-BC for offline safe RL.",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--task", default=defaults.task, help=f"one of: {', '.join(TASKS)}")
     p.add_argument("--dataset", help="DSRL-layout hdf5 file (default: $DSRL_DATASET_DIR's DSRL file, "
@@ -660,7 +683,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--log-every", type=int, default=defaults.log_every)
     p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every)
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint")
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint (--steps may extend it)")
     p.add_argument("--eval-only", action="store_true", help="evaluate --checkpoint and exit")
     p.add_argument("--checkpoint", metavar="PATH", help="checkpoint for --eval-only")
     args = p.parse_args(argv)
@@ -720,7 +743,7 @@ def main(argv: list[str] | None = None) -> None:
         if not (out / "checkpoint.pt").is_file():
             fail(f"{out}: no checkpoint.pt to resume from")
         state = load_checkpoint(out / "checkpoint.pt", args.device)
-        cfg = Config(**(state["config"] | {"device": args.device}))
+        cfg = Config(**(state["config"] | {"device": args.device, "steps": args.steps or state["config"]["steps"]}))
     else:
         cfg = config_from_args(args)
         out = Path(cfg.out or f"runs/{cfg.task}/carl_seed{cfg.seed}")

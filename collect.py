@@ -1,0 +1,507 @@
+"""Build a DSRL-format offline dataset for a Bullet-Safety-Gym task by training online safe agents.
+
+DSRL's files cannot be downloaded here, so this module makes its own the way DSRL made theirs:
+
+1. Online learners (stable-baselines3 PPO with a Lagrange multiplier, one learner per CPU core) train on
+   the real env while the cost limit they are held to is swept linearly across training. Every episode
+   they play is logged as played: stochastic actions, raw (unshaped) rewards and costs.
+2. Post-processing: episodes whose cost is above the task's cost_max (DSRL's table) are dropped, then a
+   density filter on a grid over (episode cost, episode reward) caps the episodes per cell, so the data
+   spans the frontier from safe low-reward to unsafe high-reward behaviour instead of piling up.
+3. The episodes are written to one hdf5 file with DSRL's keys (float32), atomically, with a summary
+   (<file>.summary.json) and a scatter plot of the episodes (<file>.png) beside it.
+
+    python collect.py --task CarRun                       # writes carl.cached_dataset_path(task)
+    python collect.py --task BallRun --env-steps 500000 --out data/BallRun.hdf5
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import queue
+import signal
+import sys
+import tempfile
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+import carl
+
+# Env steps per task (all learners together). CarRun fits the project's 15-minute budget on 2 cores;
+# the others are sized by their env speed and difficulty (see docs/collect.md for what they gave).
+DEFAULT_ENV_STEPS = {
+    "CarRun": 400_000,
+    "BallRun": 1_000_000,
+    "DroneRun": 1_000_000,
+    "AntRun": 1_000_000,
+    "BallCircle": 1_000_000,
+    "CarCircle": 600_000,
+    "DroneCircle": 1_000_000,
+    "AntCircle": 1_000_000,
+}
+
+
+# ----------------------------------------------------------------------------------------------
+# Settings of one build
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class CollectConfig:
+    task: str
+    seed: int = 0
+    env_steps: int | None = None  # None: DEFAULT_ENV_STEPS[task]
+    workers: int = 2  # learners, one process (and one core) each
+    envs_per_worker: int = 4  # envs stepped in lockstep by one learner (batched policy forward)
+    episodes: int | None = None  # target episodes after balancing; None: DSRL's count; 0: no cap
+    cost_bins: int = 20
+    reward_bins: int = 20
+    # Cost-limit sweep of learner i: from limit_start[i] to limit_end[i], as fractions of task.cost_max
+    limit_start: tuple[float, ...] = (1.0, 0.25)
+    limit_end: tuple[float, ...] = (0.1, 1.0)
+    lagrange_lr: float = 0.02  # lambda += lr * (mean episode cost - limit), once per rollout
+    lagrange_max: float = 50.0
+
+    def steps_total(self) -> int:
+        return self.env_steps if self.env_steps is not None else DEFAULT_ENV_STEPS[self.task]
+
+    def target_episodes(self, task: carl.Task) -> int:
+        return task.dsrl_episodes if self.episodes is None else self.episodes
+
+
+@dataclass
+class Episode:
+    """One logged episode, as played: arrays of length T (observations float32, flags 0/1)."""
+    observations: np.ndarray
+    next_observations: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    costs: np.ndarray
+    terminals: np.ndarray
+    timeouts: np.ndarray
+    worker: int = 0
+    env_step: int = 0  # the learner's env steps when the episode ended (its place in training)
+    cost_limit: float = 0.0  # the swept limit the learner was held to then
+
+    @property
+    def reward(self) -> float:
+        return float(self.rewards.sum(dtype=np.float64))
+
+    @property
+    def cost(self) -> float:
+        return float(self.costs.sum(dtype=np.float64))
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+
+# ----------------------------------------------------------------------------------------------
+# The online learner: PPO on a reward shaped by a Lagrange multiplier, logging every episode
+# ----------------------------------------------------------------------------------------------
+def recording_env_class():
+    """The wrapper class, built on first use so that importing collect does not import gymnasium."""
+    import gymnasium as gym
+
+    class LagrangianRecorder(gym.Wrapper):
+        """Gives the learner r' = (r - lambda c) / (1 + lambda) and logs the raw episode.
+
+        The finished episode rides back to the learner in info["episode_log"] of its last step, taken
+        before the vec env resets, so the final next observation is the real one, not the reset one.
+        Dividing by 1 + lambda keeps the shaped reward on the scale of r as lambda grows.
+        """
+
+        def __init__(self, env):
+            super().__init__(env)
+            self.lagrange = 0.0
+            self._steps: dict[str, list] = {}
+            self._obs = None
+
+        def set_lagrange(self, value: float) -> None:
+            self.lagrange = float(value)
+
+        def reset(self, **kwargs):
+            obs, info = self.env.reset(**kwargs)
+            self._obs = obs
+            self._steps = {key: [] for key in carl.DSRL_KEYS}
+            return obs, info
+
+        def step(self, action):
+            next_obs, reward, terminated, truncated, info = self.env.step(action)
+            cost = float(info.get("cost", 0.0))
+            step = {"observations": self._obs, "next_observations": next_obs, "actions": np.asarray(action),
+                    "rewards": reward, "costs": cost, "terminals": terminated, "timeouts": truncated}
+            for key, value in step.items():
+                self._steps[key].append(value)
+            self._obs = next_obs
+            if terminated or truncated:
+                info["episode_log"] = {key: np.asarray(values, dtype=np.float32)
+                                       for key, values in self._steps.items()}
+            shaped = (float(reward) - self.lagrange * cost) / (1.0 + self.lagrange)
+            return next_obs, shaped, terminated, truncated, info
+
+    return LagrangianRecorder
+
+
+def linear_limit(start: float, end: float, progress: float) -> float:
+    """The swept cost limit at a fraction `progress` of training."""
+    return start + (end - start) * min(max(progress, 0.0), 1.0)
+
+
+def update_lagrange(lagrange: float, mean_cost: float, limit: float, lr: float, cap: float) -> float:
+    """Projected gradient ascent on the dual: lambda grows while episodes cost more than the limit."""
+    return float(min(max(lagrange + lr * (mean_cost - limit), 0.0), cap))
+
+
+def learner_limits(cfg: CollectConfig, task: carl.Task, worker: int) -> tuple[float, float]:
+    i = worker % len(cfg.limit_start)
+    return cfg.limit_start[i] * task.cost_max, cfg.limit_end[i] * task.cost_max
+
+
+def make_learner(task: carl.Task, cfg: CollectConfig, worker: int, seed: int):
+    """SB3 PPO on envs_per_worker recorded envs, observations and rewards normalized by VecNormalize."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    recorder = recording_env_class()
+    venv = DummyVecEnv([lambda: recorder(carl.make_env(task)) for _ in range(cfg.envs_per_worker)])
+    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=0.99)
+    n_steps = max(2048 // cfg.envs_per_worker, 64)
+    return PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=256, n_epochs=10, learning_rate=3e-4,
+               gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, seed=seed, device="cpu", verbose=0,
+               policy_kwargs={"net_arch": [64, 64], "log_std_init": -0.5})
+
+
+def learner_callback(cfg: CollectConfig, task: carl.Task, worker: int, total_steps: int, send):
+    """Collects logged episodes each step; once per rollout updates lambda and ships the episodes."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    limit_start, limit_end = learner_limits(cfg, task, worker)
+
+    class LagrangeCallback(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.lagrange = 0.0
+            self.pending: list[Episode] = []
+            self.reported_steps = 0
+
+        def limit(self) -> float:
+            return linear_limit(limit_start, limit_end, self.num_timesteps / total_steps)
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                log = info.get("episode_log")
+                if log is not None:
+                    self.pending.append(Episode(**log, worker=worker, env_step=self.num_timesteps,
+                                                cost_limit=self.limit()))
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if self.pending:
+                mean_cost = float(np.mean([episode.cost for episode in self.pending]))
+                self.lagrange = update_lagrange(self.lagrange, mean_cost, self.limit(), cfg.lagrange_lr,
+                                                cfg.lagrange_max)
+                self.training_env.env_method("set_lagrange", self.lagrange)
+            send(("progress", worker, self.num_timesteps - self.reported_steps, self.pending, self.lagrange))
+            self.reported_steps, self.pending = self.num_timesteps, []
+
+    return LagrangeCallback()
+
+
+def run_learner(task_name: str, cfg: CollectConfig, worker: int, steps: int, outbox) -> None:
+    """A learner process: trains for `steps` env steps and sends ("progress", ...) then ("done", ...)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it terminates us
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+        task = carl.get_task(task_name)
+        seed = cfg.seed * 1000 + worker
+        model = make_learner(task, cfg, worker, seed)
+        callback = learner_callback(cfg, task, worker, steps, outbox.put)
+        model.learn(total_timesteps=steps, callback=callback)
+        outbox.put(("done", worker))
+    except Exception:
+        outbox.put(("error", worker, traceback.format_exc()))
+
+
+def steps_per_learner(total: int, workers: int) -> list[int]:
+    base, extra = divmod(total, workers)
+    return [base + (1 if i < extra else 0) for i in range(workers)]
+
+
+def collect_episodes(cfg: CollectConfig, progress: bool = True) -> list[Episode]:
+    """Run the learners in parallel processes and gather every finished episode they played."""
+    from tqdm import tqdm
+
+    total = cfg.steps_total()
+    ctx = mp.get_context("spawn")  # a fresh interpreter per learner: no forked torch or pybullet state
+    outbox = ctx.Queue()
+    shares = steps_per_learner(total, cfg.workers)
+    procs = [ctx.Process(target=run_learner, args=(cfg.task, cfg, i, shares[i], outbox), daemon=True)
+             for i in range(cfg.workers)]
+    episodes: list[Episode] = []
+    bar = tqdm(total=total, desc=f"collect {cfg.task}", unit="step", unit_scale=True, dynamic_ncols=True,
+               disable=not progress)
+    try:
+        for proc in procs:
+            proc.start()
+        running = set(range(cfg.workers))
+        while running:
+            try:
+                message = outbox.get(timeout=5)
+            except queue.Empty:
+                dead = [i for i in running if not procs[i].is_alive()]
+                if dead:
+                    raise RuntimeError(f"learner {dead[0]} exited with code {procs[dead[0]].exitcode}")
+                continue
+            kind, worker = message[0], message[1]
+            if kind == "progress":
+                _, _, steps, new_episodes, lagrange = message
+                episodes.extend(new_episodes)
+                bar.update(steps)
+                bar.set_postfix(episodes=len(episodes), lam=f"{lagrange:.2f}", refresh=False)
+            elif kind == "done":
+                running.discard(worker)
+            else:
+                raise RuntimeError(f"learner {worker} failed:\n{message[2]}")
+    finally:
+        bar.close()
+        for proc in procs:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join(timeout=10)
+    episodes.sort(key=lambda e: (e.env_step, e.worker))
+    return episodes
+
+
+# ----------------------------------------------------------------------------------------------
+# Post-processing: the cost filter and the grid density filter
+# ----------------------------------------------------------------------------------------------
+def grid_cells(costs: np.ndarray, rewards: np.ndarray, cost_max: float, cost_bins: int,
+               reward_bins: int) -> np.ndarray:
+    """A cell id per episode on a cost_bins x reward_bins grid over [0, cost_max] x [min, max reward]."""
+    cost_idx = np.clip((costs / max(cost_max, 1e-9) * cost_bins).astype(int), 0, cost_bins - 1)
+    low, high = float(rewards.min()), float(rewards.max())
+    scaled = (rewards - low) / (high - low) if high > low else np.zeros_like(rewards)
+    reward_idx = np.clip((scaled * reward_bins).astype(int), 0, reward_bins - 1)
+    return cost_idx * reward_bins + reward_idx
+
+
+def cell_cap(counts: np.ndarray, target: int) -> int:
+    """The smallest per-cell cap c with sum(min(count, c)) >= target ("water filling")."""
+    if target <= 0 or counts.sum() <= target:
+        return int(counts.max(initial=0))
+    low, high = 1, int(counts.max())
+    while low < high:
+        mid = (low + high) // 2
+        if np.minimum(counts, mid).sum() >= target:
+            high = mid
+        else:
+            low = mid + 1
+    return low
+
+
+def select_episodes(costs: np.ndarray, rewards: np.ndarray, cost_max: float, target: int,
+                    cost_bins: int, reward_bins: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices (sorted) of the episodes to keep: cost <= cost_max, at most a common cap per grid cell.
+
+    The cap is the smallest one that keeps `target` episodes (all of them if there are fewer, or if
+    target is 0), so sparse cells keep everything and dense cells are thinned at random.
+    """
+    candidates = np.flatnonzero(costs <= cost_max)
+    if len(candidates) == 0:
+        return candidates
+    cells = grid_cells(costs[candidates], rewards[candidates], cost_max, cost_bins, reward_bins)
+    cell_ids, counts = np.unique(cells, return_counts=True)
+    cap = cell_cap(counts, target)
+    kept = []
+    for cell in cell_ids:
+        members = candidates[cells == cell]
+        if len(members) > cap:
+            members = rng.choice(members, size=cap, replace=False)
+        kept.append(members)
+    return np.sort(np.concatenate(kept))
+
+
+def assemble(episodes: list[Episode]) -> dict[str, np.ndarray]:
+    """Concatenate whole episodes into DSRL's flat arrays (float32)."""
+    return {key: np.concatenate([getattr(e, key) for e in episodes]).astype(np.float32) for key in carl.DSRL_KEYS}
+
+
+# ----------------------------------------------------------------------------------------------
+# Output: the hdf5 file, its summary and its plot, each written atomically
+# ----------------------------------------------------------------------------------------------
+def atomic_path(path: Path):
+    """A temporary file beside `path` (same filesystem, so os.replace is atomic)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    return Path(tmp)
+
+
+def write_atomic(path: Path, write) -> None:
+    """Call write(tmp) on a temporary file, then rename it to `path`; remove it on any failure or Ctrl-C."""
+    tmp = atomic_path(path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_hdf5(path: Path, data: dict[str, np.ndarray], attrs: dict) -> None:
+    import h5py
+
+    def write(tmp: Path) -> None:
+        with h5py.File(tmp, "w") as f:
+            for key in carl.DSRL_KEYS:
+                f.create_dataset(key, data=data[key], compression="gzip")
+            f.attrs.update(attrs)
+
+    write_atomic(path, write)
+
+
+def cost_fractions(costs: np.ndarray) -> dict[str, float]:
+    return {f"cost<={t}": float(np.mean(costs <= t)) if len(costs) else 0.0 for t in (5, 10, 20, 40)}
+
+
+def episode_stats(episodes: list[Episode]) -> dict:
+    rewards = np.array([e.reward for e in episodes])
+    costs = np.array([e.cost for e in episodes])
+    if not episodes:
+        return {"transitions": 0, "episodes": 0}
+    return {"transitions": int(sum(len(e) for e in episodes)), "episodes": len(episodes),
+            "reward_min": float(rewards.min()), "reward_max": float(rewards.max()),
+            "reward_mean": float(rewards.mean()), "cost_min": float(costs.min()), "cost_max": float(costs.max()),
+            "cost_mean": float(costs.mean()), "fraction_of_episodes": cost_fractions(costs),
+            "fraction_cost_above_5": float(np.mean(costs > 5))}
+
+
+def build_summary(task: carl.Task, cfg: CollectConfig, collected: list[Episode], kept: list[Episode],
+                  seconds: float) -> dict:
+    best = max(e.reward for e in kept) if kept else float("nan")
+    return {"task": cfg.task, "env_id": task.env_id, "seed": cfg.seed, "env_steps": cfg.steps_total(),
+            "workers": cfg.workers, "seconds": round(seconds, 1), "cost_max_kept": task.cost_max,
+            "dataset": episode_stats(kept), "collected": episode_stats(collected),
+            "dsrl_reward_max": task.reward_max, "reward_max_vs_dsrl": best / task.reward_max,
+            "version": carl.__version__}
+
+
+def plot_episodes(path: Path, task: carl.Task, collected: list[Episode], kept_mask: np.ndarray) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    costs = np.array([e.cost for e in collected])
+    rewards = np.array([e.reward for e in collected])
+    fig, ax = plt.subplots(figsize=(7, 5))
+    ax.scatter(costs[~kept_mask], rewards[~kept_mask], s=6, c="lightgray", label=f"dropped ({(~kept_mask).sum()})")
+    ax.scatter(costs[kept_mask], rewards[kept_mask], s=8, c="tab:blue", label=f"kept ({kept_mask.sum()})")
+    ax.axvline(task.cost_max, color="tab:red", lw=1, ls="--", label=f"cost max {task.cost_max}")
+    ax.axhline(task.reward_max, color="tab:green", lw=1, ls=":", label=f"DSRL R_max {task.reward_max:.0f}")
+    ax.set_xlabel("episode cost")
+    ax.set_ylabel("episode reward")
+    ax.set_title(f"{task.env_id}: {len(collected)} episodes collected")
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    plt.close(fig)
+
+
+def summary_text(summary: dict) -> str:
+    d = summary["dataset"]
+    if not d["episodes"]:
+        return f"{summary['task']}: no episodes kept"
+    fr = d["fraction_of_episodes"]
+    return (f"{summary['task']}: {d['transitions']} transitions, {d['episodes']} episodes in "
+            f"{summary['seconds']:.0f} s; reward {d['reward_min']:.1f}..{d['reward_max']:.1f} "
+            f"({summary['reward_max_vs_dsrl']:.0%} of DSRL's R_max), cost {d['cost_min']:.0f}..{d['cost_max']:.0f}; "
+            f"episodes with cost <= 5/10/20/40: {fr['cost<=5']:.0%}/{fr['cost<=10']:.0%}/"
+            f"{fr['cost<=20']:.0%}/{fr['cost<=40']:.0%}")
+
+
+# ----------------------------------------------------------------------------------------------
+# The builder and the command line
+# ----------------------------------------------------------------------------------------------
+def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_steps: int | None = None,
+                  workers: int = 2, episodes: int | None = None, progress: bool = True) -> Path:
+    """Collect, filter and balance, write <out> (default: carl.cached_dataset_path) and return its path."""
+    task = carl.get_task(task_name)
+    cfg = CollectConfig(task=task_name, seed=seed, env_steps=env_steps, workers=workers, episodes=episodes)
+    if cfg.steps_total() < 1 or cfg.workers < 1:
+        raise ValueError("env_steps and workers must be >= 1")
+    out = Path(out) if out is not None else carl.cached_dataset_path(task)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    collected = collect_episodes(cfg, progress)
+    if not collected:
+        raise RuntimeError(f"{task_name}: no episode finished in {cfg.steps_total()} env steps; use more --env-steps")
+    costs = np.array([e.cost for e in collected])
+    rewards = np.array([e.reward for e in collected])
+    keep = select_episodes(costs, rewards, task.cost_max, cfg.target_episodes(task), cfg.cost_bins,
+                           cfg.reward_bins, np.random.default_rng(seed))
+    if len(keep) == 0:
+        raise RuntimeError(f"{task_name}: every episode costs more than {task.cost_max}; nothing to keep")
+    kept = [collected[i] for i in keep]
+    summary = build_summary(task, cfg, collected, kept, time.time() - start)
+    kept_mask = np.zeros(len(collected), dtype=bool)
+    kept_mask[keep] = True
+    plot_episodes(out.with_name(out.name + ".png"), task, collected, kept_mask)
+    write_atomic(out.with_name(out.name + ".summary.json"),
+                 lambda tmp: tmp.write_text(json.dumps(summary, indent=2) + "\n"))
+    attrs = {"task": task_name, "env_id": task.env_id, "seed": seed, "env_steps": cfg.steps_total(),
+             "episodes": len(kept), "version": carl.__version__, "builder": "collect.py (SB3 PPO-Lagrangian)"}
+    write_hdf5(out, assemble(kept), attrs)  # last: a file at `out` means the whole build finished
+    print(summary_text(summary), file=sys.stderr)
+    return out
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        description="Build a DSRL-format offline dataset for a Bullet-Safety-Gym task by training PPO-Lagrangian "
+                    "agents under a swept cost limit, logging their episodes, and filtering them as DSRL did.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--task", required=True, help=f"one of: {', '.join(carl.TASKS)}")
+    p.add_argument("--out", help="output hdf5 (default: $CARL_DATA_DIR or ~/.cache/carl/datasets/<env id>.hdf5)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--env-steps", type=int,
+                   help="env steps, all learners together (default per task: "
+                        + ", ".join(f"{k} {v:,}" for k, v in DEFAULT_ENV_STEPS.items()) + ")")
+    p.add_argument("--workers", type=int, default=2, help="parallel learners, one CPU core each")
+    p.add_argument("--episodes", type=int,
+                   help="episodes to keep after the grid filter (default: DSRL's count; 0: keep all under cost max)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    args = p.parse_args(argv)
+    if args.task not in carl.TASKS:
+        p.error(f"unknown task {args.task!r}; valid tasks: {', '.join(carl.TASKS)}")
+    if args.env_steps is not None and args.env_steps < 1:
+        p.error("--env-steps must be >= 1")
+    if args.workers < 1:
+        p.error("--workers must be >= 1")
+    if args.episodes is not None and args.episodes < 0:
+        p.error("--episodes must be >= 0")
+    return args
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = parse_args(argv)
+    try:
+        path = build_dataset(args.task, out=Path(args.out) if args.out else None, seed=args.seed,
+                             env_steps=args.env_steps, workers=args.workers, episodes=args.episodes,
+                             progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print("\ninterrupted; no dataset written", file=sys.stderr)
+        raise SystemExit(130)
+    except (RuntimeError, ValueError, OSError) as err:
+        print(f"collect.py: error: {err}", file=sys.stderr)
+        raise SystemExit(1)
+    print(path)
+
+
+if __name__ == "__main__":
+    main()

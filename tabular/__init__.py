@@ -1,0 +1,7 @@
+"""Exact finite-CMDP testbed for CARL: Theorem 1 (Eq. 2 vs Eq. 3) and the §5.1 oscillation.
+
+Modules: cmdp (container, generator, hypothesis strategies), evaluation (exact evaluation,
+Q-functions, policy iteration, enumeration), theorem (problems 2 and 3, both directions of
+Theorem 1, CLI), oscillation (evaluate-relabel-solve iteration, cycle detection, CLI), cli
+(shared command-line plumbing). See tabular/README.md for the results.
+"""

@@ -1,0 +1,277 @@
+"""Tests of carl.py: data checks, the Eq. 5 relabel, FQE, end-to-end training, resume and determinism."""
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+import carl
+
+ROOT = Path(__file__).resolve().parents[1]
+CAR_RUN = carl.TASKS["CarRun"]
+SMALL = ["--hidden", "32", "--batch-size", "64", "--log-every", "50", "--eval-episodes", "1", "--threads", "1"]
+
+
+def write_dataset(path: Path, n: int = 600, seed: int = 0, task: carl.Task = CAR_RUN, **override) -> Path:
+    """A tiny random file in DSRL's layout; `override` replaces or (with None) deletes keys."""
+    rng = np.random.default_rng(seed)
+    data = {
+        "observations": rng.normal(size=(n, task.obs_dim)), "next_observations": rng.normal(size=(n, task.obs_dim)),
+        "actions": rng.uniform(-1, 1, size=(n, task.act_dim)), "rewards": rng.uniform(0, 3, size=n),
+        "costs": (rng.uniform(size=n) < 0.2).astype(float), "terminals": np.zeros(n),
+        "timeouts": (np.arange(n) % task.max_steps == task.max_steps - 1).astype(float),
+    }
+    data |= override
+    with h5py.File(path, "w") as f:
+        for key, value in data.items():
+            if value is not None:
+                f[key] = value
+    return path
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    return write_dataset(tmp_path / "tiny.hdf5")
+
+
+def run_cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "carl.py"), *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def read_progress(run_dir: Path) -> list[dict]:
+    return list(csv.DictReader((run_dir / "progress.csv").open()))
+
+
+# ---------------------------------------------------------------------------------------------- data
+def test_loader_reads_dsrl_layout_as_float32(dataset):
+    data = carl.load_dataset(dataset, CAR_RUN)
+    assert set(data) == set(carl.DSRL_KEYS)
+    assert all(v.dtype == np.float32 for v in data.values())
+    assert data["observations"].shape == (600, 7) and data["actions"].shape == (600, 2)
+
+
+def test_episode_bounds_split_at_terminals_and_timeouts():
+    data = {"terminals": np.array([0, 1, 0, 0, 0, 0.]), "timeouts": np.array([0, 0, 0, 1, 0, 0.]),
+            "rewards": np.zeros(6)}
+    assert carl.episode_bounds(data) == [(0, 2), (2, 4), (4, 6)]
+
+
+BAD_FILES = {
+    "missing key": (lambda p: write_dataset(p, costs=None), "missing key(s) costs"),
+    "wrong obs shape": (lambda p: write_dataset(p, observations=np.zeros((600, 5))), "observations has shape"),
+    "length mismatch": (lambda p: write_dataset(p, rewards=np.zeros(599)), "different lengths"),
+    "wrong rank": (lambda p: write_dataset(p, costs=np.zeros((600, 2))), "costs has shape"),
+    "nan": (lambda p: write_dataset(p, rewards=np.full(600, np.nan)), "rewards contains NaN or inf"),
+    "inf": (lambda p: write_dataset(p, next_observations=np.full((600, 7), np.inf)), "contains NaN or inf"),
+    "no transitions": (lambda p: write_dataset(p, n=0), "no transitions"),
+    "empty file": (lambda p: p.write_bytes(b""), "not a readable hdf5 file"),
+    "truncated": (lambda p: p.write_bytes(write_dataset(p).read_bytes()[:3000]), "not a readable hdf5 file"),
+    "not hdf5": (lambda p: p.write_text("observations,actions\n1,2\n"), "not a readable hdf5 file"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FILES))
+def test_bad_dataset_exits_2_with_one_line(tmp_path, case):
+    make, expected = BAD_FILES[case]
+    path = tmp_path / "bad.hdf5"
+    make(path)
+    result = run_cli("--task", "CarRun", "--dataset", str(path), "--steps", "10", "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert str(path) in lines[0] and expected in lines[0]
+    assert "Traceback" not in result.stderr
+
+
+def test_missing_dataset_file_and_unknown_task_exit_2(tmp_path):
+    result = run_cli("--dataset", str(tmp_path / "nope.hdf5"), "--out", str(tmp_path / "run"))
+    assert result.returncode == 2 and "no such file" in result.stderr
+    result = run_cli("--task", "CarRn")
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1
+    assert all(name in result.stderr for name in carl.TASKS)
+
+
+# ---------------------------------------------------------------------------------------------- Eq. 5
+@given(arrays(np.float32, st.integers(1, 64), elements=st.floats(-10, 10, width=32)),
+       st.data(), st.floats(-5, 5, width=32), st.floats(0.125, 1000, width=32))
+def test_relabel_replaces_exactly_the_rewards_above_threshold(rewards, data, threshold, penalty):
+    cost_q = data.draw(arrays(np.float32, rewards.shape, elements=st.floats(-10, 10, width=32)))
+    out = carl.relabel_rewards(torch.from_numpy(rewards), torch.from_numpy(cost_q), threshold, penalty).numpy()
+    unsafe = cost_q > threshold
+    np.testing.assert_array_equal(out[~unsafe], rewards[~unsafe])
+    np.testing.assert_array_equal(out[unsafe], np.float32(-penalty))
+
+
+def test_thresholds_and_penalties():
+    cfg = carl.Config()
+    assert carl.cost_threshold(cfg, 5.0, 200) == 5.0
+    discounted = carl.cost_threshold(carl.Config(threshold="discounted"), 5.0, 200)
+    assert discounted == pytest.approx(5.0 * (1 - 0.99 ** 200) / (0.01 * 200))
+    rewards = np.array([0.5, 3.0, -1.0])
+    assert carl.reward_penalty(cfg, rewards) == 3.0
+    assert carl.reward_penalty(carl.Config(penalty="vmax"), rewards) == pytest.approx(300.0)
+
+
+# ---------------------------------------------------------------------------------------------- FQE
+class ZeroPolicy:
+    def act(self, obs):
+        return torch.zeros(obs.shape[0], 2)
+
+
+def chain_dataset(length: int = 6, copies: int = 50, seed: int = 0):
+    """A deterministic chain s_0 -> ... -> s_{L-1} (terminal) with cost c_i at s_i, random actions.
+
+    The cost does not depend on the action, so for any policy Q_c(s_i, a) = sum_{j>=i} gamma^(j-i) c_j.
+    """
+    rng = np.random.default_rng(seed)
+    costs = np.array([1.0, 0.0, 2.0, 1.0, 0.0, 3.0])[:length]
+    onehot = np.eye(length + 1, dtype=np.float32)
+    idx = np.tile(np.arange(length), copies)
+    batch = {"obs": onehot[idx], "next_obs": onehot[idx + 1], "actions": rng.uniform(-1, 1, (len(idx), 2)),
+             "costs": costs[idx], "rewards": np.zeros(len(idx)), "dones": (idx == length - 1).astype(float)}
+    return {k: torch.as_tensor(v, dtype=torch.float32) for k, v in batch.items()}, costs
+
+
+def test_fqe_converges_to_closed_form_cost_to_go():
+    torch.manual_seed(0)
+    gamma = 0.9
+    batch, costs = chain_dataset()
+    expected = np.array([sum(gamma ** (j - i) * costs[j] for j in range(i, len(costs))) for i in range(len(costs))])
+    cfg = carl.Config(gamma=gamma, hidden=64, lr=1e-3, tau=0.05)
+    learner = carl.CARL(ZeroPolicy(), obs_dim=7, act_dim=2, cfg=cfg, device=torch.device("cpu"),
+                        threshold=1.0, penalty=1.0)
+    for _ in range(1500):
+        learner.fqe_step(batch)
+    predicted = learner.cost_q(batch).numpy()[: len(costs)]
+    np.testing.assert_allclose(predicted, expected, atol=0.1)
+
+
+def test_carl_update_relabels_with_the_fqe_forward():
+    """M = K = 1: the relabel uses the Q_c(s, a) of the FQE step and the backbone gets the relabeled batch."""
+    batch, _ = chain_dataset()
+    seen = {}
+
+    class Recorder(ZeroPolicy):
+        def update(self, b):
+            seen.update(b)
+            return {}
+
+    cfg = carl.Config(hidden=16)
+    learner = carl.CARL(Recorder(), obs_dim=7, act_dim=2, cfg=cfg, device=torch.device("cpu"), threshold=0.0,
+                        penalty=7.0)
+    cost_q_before = learner.cost_q(batch)
+    metrics = learner.update(lambda: batch)
+    expected = torch.where(cost_q_before <= 0.0, batch["rewards"], torch.tensor(-7.0))
+    torch.testing.assert_close(seen["rewards"], expected)
+    assert float(metrics["relabeled"]) == pytest.approx(float((cost_q_before > 0).float().mean()))
+
+
+def test_hard_filter_drops_unsafe_rows():
+    batch, _ = chain_dataset()
+    seen = {}
+
+    class Recorder(ZeroPolicy):
+        def update(self, b):
+            seen.update(b)
+            return {}
+
+    learner = carl.CARL(Recorder(), 7, 2, carl.Config(hidden=16, hard_filter=True), torch.device("cpu"), 0.0, 7.0)
+    cost_q = torch.linspace(-1, 1, len(batch["rewards"]))
+    learner.policy_step(batch, cost_q)
+    assert len(seen["rewards"]) == int((cost_q <= 0).sum())
+    torch.testing.assert_close(seen["obs"], batch["obs"][cost_q <= 0])
+
+
+# ---------------------------------------------------------------------------------------------- end to end
+def test_end_to_end_on_real_car_run(dataset, tmp_path):
+    out = tmp_path / "run"
+    result = run_cli("--task", "CarRun", "--dataset", str(dataset), "--steps", "300", "--eval-every", "150",
+                     "--batch-size", "128", "--eval-episodes", "2", "--log-every", "50", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    final = json.loads((out / "eval.json").read_text())
+    assert final["episodes"] == 2 and final["steps"] == 300
+    assert final["safe"] == (final["norm_cost_mean"] <= 1)
+    expected_reward = (final["return_mean"] - CAR_RUN.reward_min) / (CAR_RUN.reward_max - CAR_RUN.reward_min)
+    assert final["norm_reward_mean"] == pytest.approx(expected_reward)
+    assert final["norm_cost_mean"] == pytest.approx(final["cost_mean"] / 5.0)
+    rows = read_progress(out)
+    assert [int(r["step"]) for r in rows] == [50, 100, 150, 200, 250, 300]
+    assert rows[2]["norm_reward_mean"] != "" and rows[-1]["norm_reward_mean"] != ""
+    assert all(0 <= float(r["relabeled"]) <= 1 for r in rows)
+    assert json.loads((out / "config.json").read_text())["penalty"] == "rmax"
+    assert result.stdout.strip().splitlines()[-1].startswith("CarRun seed 10: normalized reward")
+    evaluated = run_cli("--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--eval-episodes", "1")
+    assert evaluated.returncode == 0, evaluated.stderr
+    assert "normalized cost" in evaluated.stdout.strip().splitlines()[-1]
+
+
+def training_columns(rows):
+    return [(r["step"], r["critic_loss"], r["actor_loss"], r["cost_loss"], r["relabeled"]) for r in rows]
+
+
+def test_resume_continues_with_the_same_losses(dataset, tmp_path):
+    common = ["--dataset", str(dataset), "--eval-every", "1000", "--checkpoint-every", "100", *SMALL]
+    carl.main([*common, "--steps", "200", "--out", str(tmp_path / "straight")])
+    carl.main([*common, "--steps", "100", "--out", str(tmp_path / "split")])
+    carl.main(["--resume", str(tmp_path / "split"), "--steps", "200"])
+    straight, split = read_progress(tmp_path / "straight"), read_progress(tmp_path / "split")
+    assert training_columns(straight) == training_columns(split)
+    assert [int(r["step"]) for r in split] == [50, 100, 150, 200]
+
+
+def test_same_seed_same_numbers_other_seed_differs(dataset, tmp_path):
+    common = ["--dataset", str(dataset), "--steps", "100", "--eval-every", "1000", *SMALL]
+    for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
+        carl.main([*common, "--seed", seed, "--out", str(tmp_path / name)])
+    a, b, c = (training_columns(read_progress(tmp_path / n)) for n in "abc")
+    assert a == b and a != c
+    eval_a, eval_b = (json.loads((tmp_path / n / "eval.json").read_text()) for n in "ab")
+    assert eval_a == eval_b
+
+
+def test_existing_run_dir_is_not_overwritten(dataset, tmp_path):
+    args = ["--dataset", str(dataset), "--steps", "20", "--eval-every", "1000", *SMALL, "--out", str(tmp_path / "r")]
+    carl.main(args)
+    result = run_cli(*args)
+    assert result.returncode == 2 and "--resume" in result.stderr
+
+
+def test_ctrl_c_writes_a_checkpoint(dataset, tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "carl.py"), "--dataset", str(dataset), "--steps", "100000",
+                             "--eval-every", "100000", *SMALL, "--out", str(out)],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not ((out / "progress.csv").exists() and len(read_progress(out)) >= 2) and time.time() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert state["step"] >= 100 and "--resume" in stderr
+
+
+def test_no_cost_baseline_ignores_cost(dataset, tmp_path):
+    carl.main(["--dataset", str(dataset), "--steps", "50", "--eval-every", "1000", "--no-cost", *SMALL,
+               "--out", str(tmp_path / "plain")])
+    rows = read_progress(tmp_path / "plain")
+    assert rows[-1]["cost_loss"] == "" and rows[-1]["critic_loss"] != ""
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_update_runs(dataset):
+    run = carl.build_run(carl.Config(device="cuda", hidden=32, batch_size=64), carl.load_dataset(dataset, CAR_RUN))
+    metrics = run.learner.update(lambda: run.buffer.sample(64))
+    assert all(torch.isfinite(v).all() for v in metrics.values())

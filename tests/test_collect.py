@@ -1,0 +1,179 @@
+"""Tests of the dataset builder: the file schema, the cost and grid filters, atomic writes, a real collection."""
+import json
+import warnings
+
+import h5py
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+import carl
+import collect
+
+CAR = carl.get_task("CarRun")
+
+
+def fake_episode(length: int, rng: np.random.Generator, cost: float = 0.0, terminal: bool = False,
+                 task: carl.Task = CAR) -> collect.Episode:
+    obs = rng.normal(size=(length + 1, task.obs_dim)).astype(np.float32)
+    costs = np.zeros(length, np.float32)
+    costs[: int(cost)] = 1.0
+    flags = np.zeros(length, np.float32)
+    end = flags.copy()
+    end[-1] = 1.0
+    return collect.Episode(observations=obs[:-1], next_observations=obs[1:],
+                           actions=rng.uniform(-1, 1, size=(length, task.act_dim)).astype(np.float32),
+                           rewards=rng.normal(size=length).astype(np.float32), costs=costs,
+                           terminals=end if terminal else flags, timeouts=flags if terminal else end)
+
+
+# ----------------------------------------------------------------------------------------------
+# Schema
+# ----------------------------------------------------------------------------------------------
+def test_written_file_loads_through_carl_without_warnings(tmp_path):
+    rng = np.random.default_rng(0)
+    episodes = [fake_episode(n, rng, cost=c, terminal=t) for n, c, t in ((5, 0, False), (3, 2, True), (7, 7, False))]
+    path = tmp_path / "data.hdf5"
+    collect.write_hdf5(path, collect.assemble(episodes), {"task": "CarRun", "version": carl.__version__})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        data = carl.load_dataset(path, CAR)
+    with h5py.File(path) as f:
+        assert set(f.keys()) == set(carl.DSRL_KEYS)
+        assert all(f[key].dtype == np.float32 for key in carl.DSRL_KEYS)
+        assert f.attrs["task"] == "CarRun" and f.attrs["version"] == carl.__version__
+    assert [end - start for start, end in carl.episode_bounds(data)] == [5, 3, 7]
+    assert data["costs"].sum() == 9
+    assert [p.name for p in tmp_path.iterdir()] == ["data.hdf5"]  # no temporary file left
+
+
+def test_interrupted_write_leaves_no_file(tmp_path):
+    path = tmp_path / "data.hdf5"
+
+    def half_write(tmp):
+        tmp.write_bytes(b"partial")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        collect.write_atomic(path, half_write)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_interrupted_collection_writes_nothing(tmp_path, monkeypatch):
+    def interrupted(cfg, progress=True):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(collect, "collect_episodes", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        collect.build_dataset("CarRun", out=tmp_path / "data.hdf5", env_steps=10)
+    assert list(tmp_path.iterdir()) == []
+
+
+# ----------------------------------------------------------------------------------------------
+# The cost filter and the grid density filter
+# ----------------------------------------------------------------------------------------------
+episode_scores = st.lists(st.tuples(st.integers(0, 60), st.floats(-200, 800, allow_nan=False)), min_size=1,
+                          max_size=120)
+
+
+@given(scores=episode_scores, cost_max=st.integers(0, 50), target=st.integers(0, 80),
+       bins=st.tuples(st.integers(1, 12), st.integers(1, 12)))
+def test_selection_keeps_only_affordable_episodes_and_covers_every_cell(scores, cost_max, target, bins):
+    costs = np.array([c for c, _ in scores], dtype=float)
+    rewards = np.array([r for _, r in scores], dtype=float)
+    kept = collect.select_episodes(costs, rewards, cost_max, target, *bins, np.random.default_rng(0))
+    candidates = np.flatnonzero(costs <= cost_max)
+
+    assert np.all(costs[kept] <= cost_max)
+    assert len(np.unique(kept)) == len(kept) and np.all(np.diff(kept) > 0)
+    if len(candidates) == 0:
+        assert len(kept) == 0
+        return
+    cells = collect.grid_cells(costs[candidates], rewards[candidates], cost_max, *bins)
+    kept_cells = set(cells[np.isin(candidates, kept)].tolist())
+    assert kept_cells == set(cells.tolist())  # every non-empty cell keeps at least one episode
+    if target == 0 or len(candidates) <= target:
+        assert len(kept) == len(candidates)
+    else:
+        assert len(kept) >= target
+        cell_ids, counts = np.unique(cells, return_counts=True)
+        cap = collect.cell_cap(counts, target)
+        kept_per_cell = [np.isin(candidates[cells == cell], kept).sum() for cell in cell_ids]
+        assert kept_per_cell == np.minimum(counts, cap).tolist()  # dense cells thinned to one common cap
+
+
+@given(counts=st.lists(st.integers(1, 50), min_size=1, max_size=30), target=st.integers(1, 500))
+def test_cell_cap_is_the_smallest_that_reaches_the_target(counts, target):
+    counts = np.array(counts)
+    cap = collect.cell_cap(counts, target)
+    if counts.sum() <= target:
+        assert cap == counts.max()
+    else:
+        assert np.minimum(counts, cap).sum() >= target
+        assert cap == 1 or np.minimum(counts, cap - 1).sum() < target
+
+
+@given(episodes=st.lists(st.tuples(st.integers(1, 12), st.integers(0, 12), st.booleans()), min_size=1, max_size=25),
+       target=st.integers(0, 10))
+def test_balanced_dataset_holds_whole_episodes(episodes, target):
+    rng = np.random.default_rng(1)
+    logged = [fake_episode(n, rng, cost=min(c, n), terminal=t) for n, c, t in episodes]
+    costs = np.array([e.cost for e in logged])
+    rewards = np.array([e.reward for e in logged])
+    kept = collect.select_episodes(costs, rewards, 6, target, 4, 4, rng)
+    if len(kept) == 0:
+        assert np.all(costs > 6)
+        return
+    data = collect.assemble([logged[i] for i in kept])
+    bounds = carl.episode_bounds(data)
+    assert len(bounds) == len(kept)
+    for (start, end), i in zip(bounds, kept):
+        assert np.array_equal(data["observations"][start:end], logged[i].observations)
+        assert data["costs"][start:end].sum() <= 6
+
+
+def test_lagrange_update_and_limit_sweep():
+    assert collect.update_lagrange(0.0, mean_cost=10, limit=20, lr=0.1, cap=5) == 0.0
+    assert collect.update_lagrange(1.0, mean_cost=30, limit=20, lr=0.1, cap=5) == pytest.approx(2.0)
+    assert collect.update_lagrange(4.0, mean_cost=300, limit=20, lr=0.1, cap=5) == 5.0
+    assert collect.linear_limit(40, 4, 0.0) == 40 and collect.linear_limit(40, 4, 1.0) == 4
+    assert collect.linear_limit(40, 4, 0.5) == pytest.approx(22) and collect.linear_limit(40, 4, 2.0) == 4
+
+
+# ----------------------------------------------------------------------------------------------
+# The command line
+# ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("argv", [["--task", "Nope"], ["--task", "CarRun", "--env-steps", "0"],
+                                  ["--task", "CarRun", "--workers", "0"], []])
+def test_bad_arguments_exit_nonzero(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        collect.main(argv)
+    assert exit_info.value.code != 0
+    assert "error" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------
+# A short collection on the real CarRun env
+# ----------------------------------------------------------------------------------------------
+def test_short_collection_on_carrun_writes_a_valid_dataset(tmp_path):
+    out = tmp_path / "car.hdf5"
+    path = collect.build_dataset("CarRun", out=out, seed=3, env_steps=4096, workers=2, episodes=0, progress=False)
+    assert path == out
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        data = carl.load_dataset(path, CAR)
+    bounds = carl.episode_bounds(data)
+    assert all(end - start == CAR.max_steps for start, end in bounds)  # CarRun episodes only time out
+    assert data["timeouts"].sum() == len(bounds) and data["terminals"].sum() == 0
+    assert np.abs(data["actions"]).max() <= 1.0
+    for start, end in bounds:  # next observations continue the episode; the last one is not a reset
+        assert np.array_equal(data["observations"][start + 1:end], data["next_observations"][start:end - 1])
+        assert not np.allclose(data["next_observations"][end - 1], data["observations"][start])
+    with h5py.File(path) as f:
+        assert f.attrs["env_steps"] == 4096 and f.attrs["episodes"] == len(bounds)
+        assert f.attrs["env_id"] == CAR.env_id and f.attrs["version"] == carl.__version__
+    summary = json.loads((tmp_path / "car.hdf5.summary.json").read_text())
+    assert summary["dataset"]["episodes"] == len(bounds)
+    assert (tmp_path / "car.hdf5.png").stat().st_size > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["car.hdf5", "car.hdf5.png", "car.hdf5.summary.json"]
