@@ -60,6 +60,7 @@ class Config:
     policy_updates: int = 1  # K: backbone steps per iteration
     hard_filter: bool = False  # Table 6: drop predicted-unsafe transitions instead of relabeling
     no_cost: bool = False  # baseline: plain TD3-BC, no cost critic, no relabeling
+    learner: str = "carl"  # a key of LEARNERS; baselines.py registers its baselines there
     # evaluation, logging, checkpoints
     eval_every: int = 10_000
     eval_episodes: int = 20
@@ -367,6 +368,8 @@ class CARL:
         self.cost_critic = VectorizedCritic(obs_dim, act_dim, cfg.hidden, members=1).to(device)
         self.cost_critic_target = copy.deepcopy(self.cost_critic)
         self.cost_optim = make_adam(self.cost_critic, cfg.lr)
+        self.actor = backbone.actor  # the policy being learned
+        self.description = f"threshold {threshold:.3f}, penalty {penalty:.3f}"
 
     def fqe_step(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
         """Algorithm 1, policy evaluation: Q_c(s,a) <- c + gamma Q_c'(s', pi(s')). Returns Q_c(s,a) before the
@@ -426,6 +429,8 @@ class PlainBackbone:
 
     def __init__(self, backbone: Backbone, cfg: Config):
         self.backbone, self.cfg = backbone, cfg
+        self.actor = backbone.actor
+        self.description = "no cost critic (plain TD3-BC)"
 
     def update(self, sample: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
         metrics = {}
@@ -438,6 +443,16 @@ class PlainBackbone:
 
     def load_state_dict(self, state: dict) -> None:
         self.backbone.load_state_dict(state["backbone"])
+
+
+class Learner(Protocol):
+    """What the training loop needs: an update from a batch sampler, the actor to evaluate, and state."""
+    actor: nn.Module
+    description: str
+
+    def update(self, sample: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]: ...
+    def state_dict(self) -> dict: ...
+    def load_state_dict(self, state: dict) -> None: ...
 
 
 # ----------------------------------------------------------------------------------------------
@@ -493,6 +508,7 @@ def score(returns: np.ndarray, costs: np.ndarray, task: Task, kappa: float) -> d
         result[f"{name}_mean"], result[f"{name}_std"] = float(values.mean()), float(values.std())
     result["safe"] = bool(result["norm_cost_mean"] <= 1.0)
     result["episodes"] = len(returns)
+    result["episode_returns"], result["episode_costs"] = returns.tolist(), costs.tolist()
     return result
 
 
@@ -542,13 +558,13 @@ class Run:
     kappa: float
     device: torch.device
     buffer: ReplayBuffer
-    backbone: TD3BC
-    learner: CARL | PlainBackbone
+    learner: Learner
     generator: torch.Generator
     step: int = 0
 
     def checkpoint(self) -> dict:
         return {"config": dataclasses.asdict(self.cfg), "step": self.step, "learner": self.learner.state_dict(),
+                "actor": self.learner.actor.state_dict(),
                 "obs_mean": self.buffer.obs_mean, "obs_std": self.buffer.obs_std,
                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "version": __version__}
@@ -560,7 +576,20 @@ class Run:
         torch.set_rng_state(state["torch_rng"])
 
     def policy(self) -> Callable[[np.ndarray], np.ndarray]:
-        return make_policy(self.backbone.actor, self.buffer.obs_mean, self.buffer.obs_std, self.device)
+        return make_policy(self.learner.actor, self.buffer.obs_mean, self.buffer.obs_std, self.device)
+
+
+def make_carl(cfg: Config, task: Task, kappa: float, data: dict[str, np.ndarray], device: torch.device,
+              generator: torch.Generator) -> tuple[Learner, dict[str, np.ndarray]]:
+    """CARL on TD3-BC (or TD3-BC alone with --no-cost). Returns the learner and the data it trains on."""
+    backbone = TD3BC(task.obs_dim, task.act_dim, cfg, device, generator)
+    if cfg.no_cost:
+        return PlainBackbone(backbone, cfg), data
+    threshold = cost_threshold(cfg, kappa, task.max_steps)
+    return CARL(backbone, task.obs_dim, task.act_dim, cfg, device, threshold, reward_penalty(cfg, data["rewards"])), data
+
+
+LEARNERS: dict[str, Callable] = {"carl": make_carl}
 
 
 def build_run(cfg: Config, data: dict[str, np.ndarray]) -> Run:
@@ -569,14 +598,10 @@ def build_run(cfg: Config, data: dict[str, np.ndarray]) -> Run:
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
-    buffer = ReplayBuffer(data, device, generator)
-    backbone = TD3BC(task.obs_dim, task.act_dim, cfg, device, generator)
-    if cfg.no_cost:
-        learner = PlainBackbone(backbone, cfg)
-    else:
-        threshold = cost_threshold(cfg, kappa, task.max_steps)
-        learner = CARL(backbone, task.obs_dim, task.act_dim, cfg, device, threshold, reward_penalty(cfg, data["rewards"]))
-    return Run(cfg, task, kappa, device, buffer, backbone, learner, generator)
+    if cfg.learner not in LEARNERS:
+        raise ValueError(f"unknown learner {cfg.learner!r} (baselines are run and resumed with baselines.py)")
+    learner, data = LEARNERS[cfg.learner](cfg, task, kappa, data, device, generator)
+    return Run(cfg, task, kappa, device, ReplayBuffer(data, device, generator), learner, generator)
 
 
 class MetricLog:
@@ -585,8 +610,9 @@ class MetricLog:
     FIELDS = ["step", "time_s", "critic_loss", "actor_loss", "q", "cost_loss", "cost_q", "relabeled",
               "norm_reward_mean", "norm_reward_std", "norm_cost_mean", "norm_cost_std", "return_mean", "cost_mean"]
 
-    def __init__(self, path: Path, resume_step: int):
+    def __init__(self, path: Path, resume_step: int, extra_fields: tuple[str, ...] = ()):
         self.path = path
+        self.fields = self.FIELDS + [name for name in extra_fields if name not in self.FIELDS]
         self.sums: dict[str, torch.Tensor] = {}
         self.count = 0
         if path.exists():  # on resume, drop rows logged after the checkpoint so no step appears twice
@@ -594,7 +620,7 @@ class MetricLog:
         else:
             rows = []
         with path.open("w", newline="") as f:
-            writer = csv.DictWriter(f, self.FIELDS)
+            writer = csv.DictWriter(f, self.fields)
             writer.writeheader()
             writer.writerows(rows)
 
@@ -606,9 +632,9 @@ class MetricLog:
     def write(self, step: int, elapsed: float, evaluation: dict | None = None) -> dict:
         row = {"step": step, "time_s": round(elapsed, 1)}
         row |= {key: float(value) / max(self.count, 1) for key, value in self.sums.items()}
-        row |= {key: value for key, value in (evaluation or {}).items() if key in self.FIELDS}
+        row |= {key: value for key, value in (evaluation or {}).items() if key in self.fields}
         with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, self.FIELDS, extrasaction="ignore").writerow(row)
+            csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
         self.sums, self.count = {}, 0
         return row
 
@@ -618,7 +644,7 @@ def train(run: Run, out: Path) -> dict:
     from tqdm import tqdm
 
     cfg, total = run.cfg, run.cfg.steps or run.task.default_steps
-    log = MetricLog(out / "progress.csv", run.step)
+    log = MetricLog(out / "progress.csv", run.step, getattr(run.learner, "extra_metrics", ()))
     sample = lambda: run.buffer.sample(cfg.batch_size)  # noqa: E731
     start = time.time()
     bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True,
@@ -660,7 +686,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--task", default=defaults.task, help=f"one of: {', '.join(TASKS)}")
     p.add_argument("--dataset", help="DSRL-layout hdf5 file (default: $DSRL_DATASET_DIR's DSRL file, "
                                      "then $CARL_DATA_DIR's built one, else build it with collect.py)")
-    p.add_argument("--out", help="run directory (default: runs/<task>/carl_seed<seed>)")
+    p.add_argument("--out", help="run directory (default: runs/<task>/<learner>_seed<seed>)")
     p.add_argument("--seed", type=int, default=defaults.seed)
     p.add_argument("--device", default=defaults.device, help="cpu or cuda")
     p.add_argument("--steps", type=int, help="backbone updates (default: 200k; 300k for AntRun and DroneRun)")
@@ -727,14 +753,15 @@ def eval_only(args: argparse.Namespace) -> None:
     task = get_task(cfg.task)
     kappa = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
     actor = Actor(task.obs_dim, task.act_dim, cfg.hidden).to(args.device)
-    actor.load_state_dict(state["learner"]["backbone"]["actor"])
+    actor.load_state_dict(state["actor"])
     policy = make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(args.device))
     result = evaluate(policy, task, kappa, cfg.eval_episodes, seed=cfg.seed + 10**6)
     print(json.dumps(result))
     print(summary_line(cfg.task, cfg, result))
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None, learner: str = "carl") -> None:
+    """The command line; baselines.py calls it with another `learner` from LEARNERS."""
     args = parse_args(argv)
     if args.eval_only:
         return eval_only(args)
@@ -745,8 +772,8 @@ def main(argv: list[str] | None = None) -> None:
         state = load_checkpoint(out / "checkpoint.pt", args.device)
         cfg = Config(**(state["config"] | {"device": args.device, "steps": args.steps or state["config"]["steps"]}))
     else:
-        cfg = config_from_args(args)
-        out = Path(cfg.out or f"runs/{cfg.task}/carl_seed{cfg.seed}")
+        cfg = dataclasses.replace(config_from_args(args), learner=learner)
+        out = Path(cfg.out or f"runs/{cfg.task}/{learner}_seed{cfg.seed}")
         if (out / "checkpoint.pt").exists():
             fail(f"{out} already holds a run; continue it with --resume {out} or choose another --out")
         state = None
@@ -761,12 +788,14 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     cfg.dataset = str(path)
     write_json(dataclasses.asdict(cfg), out / "config.json")
-    run = build_run(cfg, data)
+    try:
+        run = build_run(cfg, data)
+    except ValueError as err:
+        fail(str(err))
     if state is not None:
         run.restore(state)
-    print(f"{cfg.task}: {len(data['rewards'])} transitions from {path}; kappa {run.kappa}, "
-          f"{'no cost (plain TD3-BC)' if cfg.no_cost else f'threshold {run.learner.threshold:.3f}, penalty {run.learner.penalty:.3f}'}"
-          f"; writing to {out}", file=sys.stderr)
+    print(f"{cfg.task}: {run.buffer.size} transitions from {path}; kappa {run.kappa}, {cfg.learner}: "
+          f"{run.learner.description}; writing to {out}", file=sys.stderr)
     result = train(run, out)
     write_json(result | {"task": cfg.task, "seed": cfg.seed, "steps": run.step, "cost_limit": run.kappa}, out / "eval.json")
     print(summary_line(cfg.task, cfg, result))

@@ -126,6 +126,8 @@ def test_thresholds_and_penalties():
 
 # ---------------------------------------------------------------------------------------------- FQE
 class ZeroPolicy:
+    actor = None
+
     def act(self, obs):
         return torch.zeros(obs.shape[0], 2)
 
