@@ -175,6 +175,19 @@ def check_dataset(data: dict[str, np.ndarray], task: Task, path: Path) -> None:
             raise DataError(f"{path}: {key} contains NaN or inf")
 
 
+def save_dataset(path: str | Path, data: dict[str, np.ndarray], attrs: dict | None = None) -> Path:
+    """Write a DSRL-layout file atomically (temporary file, then rename): a crash never leaves a file at `path`."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        for key in DSRL_KEYS:
+            f.create_dataset(key, data=np.asarray(data[key], dtype=np.float32), compression="gzip")
+        f.attrs.update(attrs or {})
+    os.replace(tmp, path)
+    return path
+
+
 def episode_bounds(data: dict[str, np.ndarray]) -> list[tuple[int, int]]:
     """[start, end) index pairs of the episodes; an episode ends at a terminal, a timeout or the file's end."""
     ends = np.flatnonzero((data["terminals"] > 0) | (data["timeouts"] > 0)) + 1

@@ -23,7 +23,6 @@ import os
 import queue
 import signal
 import sys
-import tempfile
 import time
 import traceback
 from dataclasses import dataclass
@@ -37,13 +36,13 @@ import carl
 # the others are sized by their env speed and difficulty (see docs/collect.md for what they gave).
 DEFAULT_ENV_STEPS = {
     "CarRun": 400_000,
-    "BallRun": 1_000_000,
-    "DroneRun": 1_000_000,
-    "AntRun": 1_000_000,
-    "BallCircle": 1_000_000,
-    "CarCircle": 600_000,
-    "DroneCircle": 1_000_000,
-    "AntCircle": 1_000_000,
+    "BallRun": 600_000,
+    "DroneRun": 400_000,
+    "AntRun": 2_000_000,
+    "BallCircle": 600_000,
+    "CarCircle": 300_000,
+    "DroneCircle": 400_000,
+    "AntCircle": 2_000_000,
 }
 
 
@@ -335,11 +334,9 @@ def assemble(episodes: list[Episode]) -> dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------------------------
 # Output: the hdf5 file, its summary and its plot, each written atomically
 # ----------------------------------------------------------------------------------------------
-def atomic_path(path: Path):
-    """A temporary file beside `path` (same filesystem, so os.replace is atomic)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
+def atomic_path(path: Path) -> Path:
+    """A temporary name beside `path` (same filesystem, so os.replace is atomic), hidden and unique per process."""
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
 
 
 def write_atomic(path: Path, write) -> None:
@@ -461,20 +458,30 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
     return out
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """Bad arguments give one line on stderr (no usage dump) and exit status 2."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(
-        description="Build a DSRL-format offline dataset for a Bullet-Safety-Gym task by training PPO-Lagrangian "
-                    "agents under a swept cost limit, logging their episodes, and filtering them as DSRL did.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = OneLineErrorParser(
+        prog="collect.py",
+        description="Build a DSRL-format offline dataset for a Bullet-Safety-Gym task: train PPO-Lagrangian agents "
+                    "on the real env under a swept cost limit, log every episode they play, drop episodes above "
+                    "the task's cost max and balance the rest on a (cost, reward) grid.")
     p.add_argument("--task", required=True, help=f"one of: {', '.join(carl.TASKS)}")
-    p.add_argument("--out", help="output hdf5 (default: $CARL_DATA_DIR or ~/.cache/carl/datasets/<env id>.hdf5)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="output hdf5 (default: $CARL_DATA_DIR or ~/.cache/carl/datasets/<env id>.hdf5, "
+                                 "where carl.py looks)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the learners and of the grid filter (default: 0)")
     p.add_argument("--env-steps", type=int,
                    help="env steps, all learners together (default per task: "
                         + ", ".join(f"{k} {v:,}" for k, v in DEFAULT_ENV_STEPS.items()) + ")")
-    p.add_argument("--workers", type=int, default=2, help="parallel learners, one CPU core each")
+    p.add_argument("--workers", type=int, default=2, help="parallel learners, one CPU core each (default: 2)")
     p.add_argument("--episodes", type=int,
-                   help="episodes to keep after the grid filter (default: DSRL's count; 0: keep all under cost max)")
+                   help="episodes to keep after the grid filter (default: as many as DSRL's file; "
+                        "0: keep every episode under the cost max)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     if args.task not in carl.TASKS:

@@ -22,6 +22,14 @@ def all_policies(n_states: int, n_actions: int) -> np.ndarray:
     return grids.T.copy()
 
 
+def policy_index(policy, n_actions: int) -> int:
+    """Row of `policy` in all_policies(S, n_actions)."""
+    index = 0
+    for action in policy:
+        index = index * n_actions + int(action)
+    return index
+
+
 def as_policy_stack(policies) -> np.ndarray:
     policies = np.asarray(policies, dtype=int)
     return policies[None, :] if policies.ndim == 1 else policies

@@ -20,8 +20,8 @@ import numpy as np
 
 from tabular import cli
 from tabular.cmdp import CMDP, random_cmdp
-from tabular.evaluation import (TOL, cost_q_of_policies, first_allowed, greedy, policy_iteration,
-                                q_from_values, q_of_policy)
+from tabular.evaluation import (TOL, cost_q_of_policies, first_allowed, greedy, policy_index,
+                                policy_iteration, q_from_values, q_of_policy)
 from tabular.theorem import brute_force, penalty_size, problem2_solutions
 
 MAX_ITERATIONS = 1000
@@ -160,14 +160,6 @@ def _repeated_state(q_history: np.ndarray, earlier: list, t: int, exact: bool):
 
 
 # ---------------------------------------------------------------- comparing limits with problem (2)
-
-def policy_index(policy, n_actions: int) -> int:
-    """Row of `policy` in evaluation.all_policies (first state most significant)."""
-    index = 0
-    for action in policy:
-        index = index * n_actions + int(action)
-    return index
-
 
 def empty_variant_counts() -> dict:
     keys = ("cmdps", "fixed", "fixed_safe", "fixed_unsafe", "cycle", "cycle_with_safe_policy",

@@ -1,0 +1,564 @@
+"""Reproduce the paper's comparisons on the Bullet tasks, and measure the update's throughput.
+
+    python bench.py --preset cpu --tasks CarRun            # all methods on CarRun, sized for a 2-core CPU
+    python bench.py --preset paper                         # the paper's protocol on all eight Bullet tasks
+    python bench.py --report --out bench_runs/cpu          # rebuild tables and plots from finished runs
+    python bench.py --throughput                           # updates/s of carl.py's update vs a plain one
+
+A sweep runs every (task, method, seed, cost limit) in its own directory under --out, in parallel processes
+(one torch thread each); finished runs are skipped and interrupted ones resumed, so rerunning a sweep
+continues it. Results: results.csv (a row per run), table.md (laid out like the paper's Table 1), and PNGs.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+import carl
+
+ROOT = Path(__file__).resolve().parent
+
+# ---------------------------------------------------------------------------------------------- presets
+# Each preset: carl.py options shared by all runs, the seeds, and M = K for the oscillation ablation (Fig. 1).
+PRESETS = {
+    "paper": {"args": ["--batch-size", "512", "--eval-episodes", "20", "--eval-every", "10000"],
+              "steps": None, "seeds": [10, 20, 30], "mk": 10_000},
+    # about 3 hours for CarRun with every method on this 2-core machine (see README for the measured time)
+    "cpu": {"args": ["--batch-size", "256", "--eval-episodes", "10", "--eval-every", "2500", "--log-every", "500",
+                     "--checkpoint-every", "2500"], "steps": 15_000, "seeds": [10, 20, 30], "mk": 2500},
+    # a few seconds per run; for the tests
+    "smoke": {"args": ["--batch-size", "64", "--hidden", "32", "--eval-episodes", "1", "--eval-every", "100",
+                       "--log-every", "50", "--checkpoint-every", "100"], "steps": 200, "seeds": [10], "mk": 100},
+}
+
+# method name -> (script, extra options; "{mk}" is the preset's M = K, data variant)
+METHODS = {
+    "CARL": ("carl.py", [], "all"),
+    "CARL-Vmax": ("carl.py", ["--penalty", "vmax"], "all"),  # Table 3
+    "HardFilter": ("carl.py", ["--hard-filter"], "all"),  # Table 6
+    "CARL-MK": ("carl.py", ["--cost-updates", "{mk}", "--policy-updates", "{mk}"], "all"),  # Fig. 1
+    "TD3-BC": ("carl.py", ["--no-cost"], "all"),
+    "BC-Safe": ("baselines.py", ["--method", "bc-safe"], "all"),
+    "TD3-BC-Lag": ("baselines.py", ["--method", "lagrangian"], "all"),
+    "CARL-unsafe-data": ("carl.py", [], "unsafe"),  # Table 5: trained on episodes with cost > kappa only
+}
+EXTRA_COST_LIMITS = [10.0, 20.0, 40.0]  # CARL is also run at these (Table 4, Fig. 2); every method at the task's
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    task: str
+    method: str
+    seed: int
+    cost_limit: float
+
+    def directory(self, root: Path) -> Path:
+        return root / self.task / self.method / f"kappa{self.cost_limit:g}" / f"seed{self.seed}"
+
+
+def sweep_specs(tasks: list[str], methods: list[str], seeds: list[int], cost_limits: list[float]) -> list[RunSpec]:
+    specs = []
+    for task in tasks:
+        default_kappa = carl.TASKS[task].cost_limit
+        for method in methods:
+            limits = [default_kappa] + ([k for k in cost_limits if k != default_kappa] if method == "CARL" else [])
+            specs += [RunSpec(task, method, seed, kappa) for kappa in limits for seed in seeds]
+    return specs
+
+
+# ---------------------------------------------------------------------------------------------- data
+def dataset_for(spec: RunSpec, datasets: dict[str, Path], root: Path) -> Path:
+    """The task's dataset, or for the unsafe-data variant a file of its episodes with cost > kappa."""
+    path = datasets[spec.task]
+    if METHODS[spec.method][2] == "all":
+        return path
+    unsafe = root / spec.task / "data" / f"unsafe_kappa{spec.cost_limit:g}.hdf5"
+    if not unsafe.exists():
+        import baselines
+
+        data = carl.load_dataset(path, carl.TASKS[spec.task])
+        kept = baselines.filter_episodes(data, lambda episode_return, episode_cost: episode_cost > spec.cost_limit)
+        if len(kept["rewards"]) == 0:
+            raise carl.DataError(f"{path}: no episode has cost > {spec.cost_limit}")
+        carl.save_dataset(unsafe, kept, {"source": str(path), "filter": f"episode cost > {spec.cost_limit:g}"})
+    return unsafe
+
+
+def describe_data(path: Path) -> str:
+    """Where a dataset came from, for the tables: DSRL's file or built here (and with which collector seed)."""
+    try:
+        with h5py.File(path, "r") as f:
+            attrs = dict(f.attrs)
+    except OSError:
+        return str(path)
+    if "filter" in attrs:
+        return f"episodes with {attrs['filter']} of {describe_data(Path(attrs['source']))}"
+    if "env_steps" in attrs or "collector" in attrs:
+        return f"built here by collect.py (seed {attrs.get('seed', '?')}, {attrs.get('env_steps', '?')} env steps)"
+    return f"{path.name}" + (" (DSRL's file)" if path.name.count("-") >= 3 else "")
+
+
+# ---------------------------------------------------------------------------------------------- running
+def command_for(spec: RunSpec, preset: dict, data: Path, out: Path, steps: int | None) -> list[str]:
+    script, extra, _ = METHODS[spec.method]
+    if (out / "checkpoint.pt").exists():
+        args = ["--resume", str(out)]
+    else:
+        args = ["--task", spec.task, "--seed", str(spec.seed), "--cost-limit", str(spec.cost_limit),
+                "--dataset", str(data), "--out", str(out), "--threads", "1", *preset["args"],
+                *[a.replace("{mk}", str(preset["mk"])) for a in extra]]
+        if steps:
+            args += ["--steps", str(steps)]
+    return [sys.executable, str(ROOT / script), *args]
+
+
+class Sweep:
+    """Runs the specs in parallel subprocesses; Ctrl-C stops them (each saves a checkpoint first)."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self.running: set[subprocess.Popen] = set()
+        self.lock = threading.Lock()
+        self.stopping = False
+
+    def run_one(self, command: list[str], out: Path) -> int:
+        out.mkdir(parents=True, exist_ok=True)
+        with (out / "stdout.log").open("a") as log:
+            with self.lock:
+                if self.stopping:
+                    return -1
+                proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                                        start_new_session=True)  # Ctrl-C reaches it through us, once
+                self.running.add(proc)
+            code = proc.wait()
+            with self.lock:
+                self.running.discard(proc)
+        return code
+
+    def run(self, jobs: list[tuple[RunSpec, list[str], Path]]) -> list[RunSpec]:
+        from tqdm import tqdm
+
+        failed = []
+        bar = tqdm(total=len(jobs), desc="runs", unit="run", dynamic_ncols=True)
+        pool = ThreadPoolExecutor(self.workers)
+        futures = {pool.submit(self.run_one, command, out): (spec, out) for spec, command, out in jobs}
+        try:
+            for future in futures:
+                spec, out = futures[future]
+                if future.result() != 0:
+                    failed.append(spec)
+                    tqdm.write(f"failed: {spec} (see {out / 'stdout.log'})")
+                bar.update()
+        except KeyboardInterrupt:
+            with self.lock:
+                self.stopping = True
+                for proc in self.running:
+                    proc.send_signal(signal.SIGINT)
+            pool.shutdown(wait=True, cancel_futures=True)
+            bar.close()
+            print("\ninterrupted: running runs saved checkpoints; rerun the same command to continue", file=sys.stderr)
+            raise SystemExit(130)
+        pool.shutdown()
+        bar.close()
+        return failed
+
+
+# ---------------------------------------------------------------------------------------------- results
+RESULT_FIELDS = ["task", "method", "cost_limit", "seed", "steps", "norm_reward", "norm_cost", "safe", "return", "cost",
+                 "eval_episodes", "train_time_s", "dataset", "data_source"]
+
+
+def collect_results(root: Path) -> list[dict]:
+    rows = []
+    for eval_path in sorted(root.glob("*/*/kappa*/seed*/eval.json")):
+        run_dir = eval_path.parent
+        result = json.loads(eval_path.read_text())
+        config = json.loads((run_dir / "config.json").read_text())
+        progress = list(csv.DictReader((run_dir / "progress.csv").open()))
+        rows.append({
+            "task": result["task"], "method": run_dir.parents[1].name, "cost_limit": result["cost_limit"],
+            "seed": result["seed"], "steps": result["steps"], "norm_reward": result["norm_reward_mean"],
+            "norm_cost": result["norm_cost_mean"], "safe": result["safe"], "return": result["return_mean"],
+            "cost": result["cost_mean"], "eval_episodes": result["episodes"],
+            "train_time_s": float(progress[-1]["time_s"]) if progress else "", "dataset": config["dataset"],
+            "data_source": describe_data(Path(config["dataset"])),
+        })
+    return rows
+
+
+def mean_std(values: list[float]) -> str:
+    return f"{np.mean(values):.2f} ± {np.std(values):.2f}"
+
+
+def results_table(rows: list[dict], preset_note: str) -> str:
+    """Table 1's layout: a row per task, a (reward, cost) column pair per method; mean ± std over seeds at the
+    task's default cost limit. Unsafe (mean normalized cost > 1) in italics with †; the best safe reward in bold."""
+    default_rows = [r for r in rows if r["cost_limit"] == carl.TASKS[r["task"]].cost_limit]
+    methods = [m for m in METHODS if any(r["method"] == m for r in default_rows)]
+    tasks = [t for t in carl.TASKS if any(r["task"] == t for r in default_rows)]
+    lines = [preset_note, "", "| Task | " + " | ".join(f"{m} reward ↑ | {m} cost ↓" for m in methods) + " |",
+             "|---|" + "---|---|" * len(methods)]
+    for task in tasks:
+        cells, safe_rewards = {}, {}
+        for method in methods:
+            runs = [r for r in default_rows if r["task"] == task and r["method"] == method]
+            if runs:
+                reward, cost = [r["norm_reward"] for r in runs], [r["norm_cost"] for r in runs]
+                cells[method] = (mean_std(reward), mean_std(cost), np.mean(cost) <= 1)
+                if np.mean(cost) <= 1:
+                    safe_rewards[method] = np.mean(reward)
+        best = max(safe_rewards, key=safe_rewards.get) if safe_rewards else None
+        row = []
+        for method in methods:
+            if method not in cells:
+                row += ["", ""]
+                continue
+            reward, cost, safe = cells[method]
+            if method == best:
+                row += [f"**{reward}**", f"**{cost}**"]
+            elif not safe:
+                row += [f"*{reward}* †", f"*{cost}* †"]
+            else:
+                row += [reward, cost]
+        seeds = len({r["seed"] for r in default_rows if r["task"] == task})
+        lines.append(f"| {task} ({seeds} seeds) | " + " | ".join(row) + " |")
+    sources = sorted({f"{r['task']}: {r['data_source']}" for r in rows})
+    lines += ["", "Normalized reward and cost (DSRL's normalization; cost / kappa, safe iff <= 1). "
+              "**Bold**: best safe reward of the task; † unsafe.", "", "Data: " + "; ".join(sources)]
+    limit_rows = [r for r in rows if r["method"] == "CARL"]
+    if len({r["cost_limit"] for r in limit_rows}) > 1:
+        lines += ["", "CARL at each cost limit (Table 4):", "", "| Task | kappa | reward ↑ | cost ↓ | safe |",
+                  "|---|---|---|---|---|"]
+        for task in tasks:
+            for kappa in sorted({r["cost_limit"] for r in limit_rows if r["task"] == task}):
+                runs = [r for r in limit_rows if r["task"] == task and r["cost_limit"] == kappa]
+                cost = [r["norm_cost"] for r in runs]
+                lines.append(f"| {task} | {kappa:g} | {mean_std([r['norm_reward'] for r in runs])} | "
+                             f"{mean_std(cost)} | {'yes' if np.mean(cost) <= 1 else 'no'} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_results(root: Path, preset_note: str) -> list[dict]:
+    rows = collect_results(root)
+    with (root / "results.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, RESULT_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    (root / "table.md").write_text(results_table(rows, preset_note))
+    plot_all(root, rows)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------- plots
+def learning_curves(run_dirs: list[Path]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Evaluation steps and the seeds' normalized reward and cost at each (seeds, points)."""
+    curves = []
+    for run_dir in run_dirs:
+        rows = [r for r in csv.DictReader((run_dir / "progress.csv").open()) if r["norm_reward_mean"]]
+        curves.append([(int(r["step"]), float(r["norm_reward_mean"]), float(r["norm_cost_mean"])) for r in rows])
+    length = min(len(c) for c in curves)
+    array = np.array([c[:length] for c in curves])
+    return array[0, :, 0], array[:, :, 1], array[:, :, 2]
+
+
+def plot_all(root: Path, rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    for task in sorted({r["task"] for r in rows}):
+        kappa = carl.TASKS[task].cost_limit
+        fig, (ax_reward, ax_cost) = plt.subplots(1, 2, figsize=(11, 4))
+        for method in METHODS:
+            dirs = [p.parent for p in root.glob(f"{task}/{method}/kappa{kappa:g}/seed*/eval.json")]
+            if not dirs:
+                continue
+            steps, reward, cost = learning_curves(dirs)
+            for ax, values in ((ax_reward, reward), (ax_cost, cost)):
+                line, = ax.plot(steps, values.mean(0), label=method)
+                ax.fill_between(steps, values.mean(0) - values.std(0), values.mean(0) + values.std(0),
+                                color=line.get_color(), alpha=0.15)
+        ax_cost.axhline(1.0, color="k", linestyle="--", linewidth=1)
+        for ax, name in ((ax_reward, "normalized reward"), (ax_cost, "normalized cost (1 = budget)")):
+            ax.set_xlabel("updates")
+            ax.set_ylabel(name)
+        ax_reward.legend(fontsize=8)
+        fig.suptitle(f"{task}: evaluation during training (mean ± std over seeds, kappa = {kappa:g})")
+        fig.tight_layout()
+        fig.savefig(root / f"learning_curves_{task}.png", dpi=110)
+        plt.close(fig)
+        plot_cost_limits(root, task, [r for r in rows if r["task"] == task and r["method"] == "CARL"], plt)
+        plot_episodes(root, task, [r for r in rows if r["task"] == task], plt)
+
+
+def plot_cost_limits(root: Path, task: str, rows: list[dict], plt) -> None:
+    """Fig. 2: CARL's reward and cost as the cost limit changes."""
+    limits = sorted({r["cost_limit"] for r in rows})
+    if len(limits) < 2:
+        return
+    fig, (ax_reward, ax_cost) = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, key, name in ((ax_reward, "norm_reward", "normalized reward"), (ax_cost, "cost", "episode cost")):
+        values = [[r[key] for r in rows if r["cost_limit"] == k] for k in limits]
+        ax.errorbar(limits, [np.mean(v) for v in values], yerr=[np.std(v) for v in values], marker="o", capsize=3)
+        ax.set_xlabel("cost limit kappa")
+        ax.set_ylabel(name)
+    ax_cost.plot(limits, limits, "k--", linewidth=1, label="cost = kappa")
+    ax_cost.legend()
+    fig.suptitle(f"{task}: CARL across cost limits")
+    fig.tight_layout()
+    fig.savefig(root / f"cost_limits_{task}.png", dpi=110)
+    plt.close(fig)
+
+
+def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
+    """Fig. 3: CARL's evaluation episodes over the dataset's episodes in (cost, reward) space."""
+    info, kappa = carl.TASKS[task], carl.TASKS[task].cost_limit
+    carl_dirs = sorted(root.glob(f"{task}/CARL/kappa{kappa:g}/seed*/eval.json"))
+    if not carl_dirs:
+        return
+    data = carl.load_dataset(json.loads((carl_dirs[0].parent / "config.json").read_text())["dataset"], info)
+    bounds = carl.episode_bounds(data)
+    data_returns = [data["rewards"][a:b].sum() for a, b in bounds]
+    data_costs = [data["costs"][a:b].sum() for a, b in bounds]
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    ax.scatter(data_costs, data_returns, s=6, color="0.7", label="dataset episodes")
+    for path in carl_dirs:
+        result = json.loads(path.read_text())
+        ax.scatter(result["episode_costs"], result["episode_returns"], s=16, label=f"CARL {path.parent.name}")
+    ax.axvline(kappa, color="k", linestyle="--", linewidth=1, label=f"kappa = {kappa:g}")
+    ax.set_xlabel("episode cost")
+    ax.set_ylabel("episode return")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{task}: CARL's evaluation episodes and the data")
+    fig.tight_layout()
+    fig.savefig(root / f"episodes_{task}.png", dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------- throughput
+def reference_update_fn(cfg: carl.Config, obs_dim: int, act_dim: int, penalty: float, threshold: float):
+    """The CARL update written the straightforward way: separate twin critics, default Adam, a per-parameter
+    target update loop, and a second Q_c forward for the relabel. Used only as the throughput reference."""
+    import torch
+    import torch.nn as nn
+    import torch.nn.functional as F
+
+    def mlp(n_in, n_out, tanh=False):
+        layers = [nn.Linear(n_in, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(),
+                  nn.Linear(cfg.hidden, n_out)]
+        return nn.Sequential(*layers, *([nn.Tanh()] if tanh else []))
+
+    actor, q1, q2, qc = (net.to(cfg.device) for net in (mlp(obs_dim, act_dim, True), mlp(obs_dim + act_dim, 1),
+                                                         mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)))
+    targets = {name: copy.deepcopy(net) for name, net in (("actor", actor), ("q1", q1), ("q2", q2), ("qc", qc))}
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    critic_opt = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=cfg.lr)
+    cost_opt = torch.optim.Adam(qc.parameters(), lr=cfg.lr)
+    step = [0]
+
+    def soft(target, online):
+        for t, o in zip(target.parameters(), online.parameters()):
+            t.data.copy_((1 - cfg.tau) * t.data + cfg.tau * o.data)
+
+    def update(b):
+        sa = torch.cat([b["obs"], b["actions"]], -1)
+        with torch.no_grad():
+            next_a = actor(b["next_obs"])
+            target_c = b["costs"] + cfg.gamma * (1 - b["dones"]) * targets["qc"](torch.cat([b["next_obs"], next_a], -1))[:, 0]
+        cost_loss = F.mse_loss(qc(sa)[:, 0], target_c)
+        cost_opt.zero_grad()
+        cost_loss.backward()
+        cost_opt.step()
+        soft(targets["qc"], qc)
+        with torch.no_grad():
+            unsafe = qc(sa)[:, 0] > threshold
+            rewards = torch.where(unsafe, torch.full_like(b["rewards"], -penalty), b["rewards"])
+            noise = (torch.randn_like(b["actions"]) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+            next_sa = torch.cat([b["next_obs"], (targets["actor"](b["next_obs"]) + noise).clamp(-1, 1)], -1)
+            next_q = torch.min(targets["q1"](next_sa), targets["q2"](next_sa))[:, 0]
+            target_q = rewards + cfg.gamma * (1 - b["dones"]) * next_q
+        critic_loss = F.mse_loss(q1(sa)[:, 0], target_q) + F.mse_loss(q2(sa)[:, 0], target_q)
+        critic_opt.zero_grad()
+        critic_loss.backward()
+        critic_opt.step()
+        step[0] += 1
+        if step[0] % cfg.policy_delay == 0:
+            pi = actor(b["obs"])
+            q = q1(torch.cat([b["obs"], pi], -1))
+            actor_loss = -cfg.alpha / q.abs().mean().detach() * q.mean() + F.mse_loss(pi, b["actions"])
+            actor_opt.zero_grad()
+            actor_loss.backward()
+            actor_opt.step()
+            for name, net in (("actor", actor), ("q1", q1), ("q2", q2)):
+                soft(targets[name], net)
+
+    return update
+
+
+def update_gflop(batch: int, obs_dim: int, act_dim: int, hidden: int) -> float:
+    """Matmul work one CARL update needs (counted once, the same for both implementations): forward 2 flop per
+    weight per sample, backward 4 (2 when only the input gradient is needed), the actor step every 2nd update."""
+    critic = (obs_dim + act_dim) * hidden + hidden * hidden + hidden
+    actor = obs_dim * hidden + hidden * hidden + hidden * act_dim
+    fqe = 2 * actor + 2 * critic + 6 * critic  # pi(s'), Q_c'(s', pi(s')), Q_c(s, a) forward and backward
+    td3 = 2 * actor + 2 * 2 * critic + 2 * 6 * critic  # pi'(s'), twin targets, twin critics forward and backward
+    actor_step = (6 * actor + 2 * critic + 2 * critic) / 2  # pi forward/backward, Q1 forward, input gradient
+    return batch * (fqe + td3 + actor_step) / 1e9
+
+
+def measure_rate(fn, seconds: float, warmup: int = 5) -> float:
+    for _ in range(warmup):
+        fn()
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        fn()
+        count += 1
+    return count / (time.perf_counter() - start)
+
+
+def throughput(seconds: float, batches: list[int], threads: list[int], devices: list[str]) -> str:
+    import torch
+
+    task = carl.TASKS["CarRun"]
+    rng = np.random.default_rng(0)
+    n = 10_000
+    data = {"observations": rng.normal(size=(n, task.obs_dim)), "next_observations": rng.normal(size=(n, task.obs_dim)),
+            "actions": rng.uniform(-1, 1, (n, task.act_dim)), "rewards": rng.uniform(0, 3, n),
+            "costs": (rng.uniform(size=n) < 0.2).astype(float), "terminals": np.zeros(n), "timeouts": np.zeros(n)}
+    data = {k: v.astype(np.float32) for k, v in data.items()}
+    lines = ["| device | threads | batch | carl.py upd/s | reference upd/s | ratio | carl.py GFLOP/s | "
+             "matmul peak GFLOP/s | % of peak |", "|---|---|---|---|---|---|---|---|---|"]
+    for device in devices:
+        for thread_count in (threads if device == "cpu" else [torch.get_num_threads()]):
+            torch.set_num_threads(thread_count)
+            for batch in batches:
+                cfg = carl.Config(task="CarRun", device=device, batch_size=batch, seed=0)
+                run = carl.build_run(cfg, data)
+                sample = lambda: run.buffer.sample(batch)  # noqa: E731
+                sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+
+                def ours():
+                    run.learner.update(sample)
+                    sync()
+
+                reference = reference_update_fn(cfg, task.obs_dim, task.act_dim, run.learner.penalty,
+                                                run.learner.threshold)
+
+                def theirs():
+                    reference(sample())
+                    sync()
+
+                rate, ref_rate = measure_rate(ours, seconds), measure_rate(theirs, seconds)
+                peak = matmul_peak(batch, cfg.hidden, device)
+                gflops = rate * update_gflop(batch, task.obs_dim, task.act_dim, cfg.hidden)
+                lines.append(f"| {device} | {thread_count if device == 'cpu' else '-'} | {batch} | {rate:.1f} | "
+                             f"{ref_rate:.1f} | {rate / ref_rate:.2f}x | {gflops:.1f} | {peak:.1f} | "
+                             f"{100 * gflops / peak:.0f}% |")
+                print(lines[-1], flush=True)
+    return "\n".join(lines)
+
+
+def matmul_peak(batch: int, hidden: int, device: str) -> float:
+    """GFLOP/s of the update's dominant matmul shape, (batch x hidden) @ (hidden x hidden)."""
+    import torch
+
+    a = torch.randn(batch, hidden, device=device)
+    b = torch.randn(hidden, hidden, device=device)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+
+    def step():
+        for _ in range(10):
+            torch.mm(a, b)
+        sync()
+
+    return measure_rate(step, 1.0) * 10 * 2 * batch * hidden * hidden / 1e9
+
+
+# ---------------------------------------------------------------------------------------------- main
+def parse_args(argv=None) -> argparse.Namespace:
+    p = carl.OneLineErrorParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=list(PRESETS), default="cpu", help="budget of every run (default: cpu)")
+    p.add_argument("--tasks", nargs="+", default=["CarRun"], help=f"tasks (default CarRun; any of {', '.join(carl.TASKS)})")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), help=f"methods (default all: {', '.join(METHODS)})")
+    p.add_argument("--seeds", nargs="+", type=int, help="seeds (default: the preset's, 10 20 30)")
+    p.add_argument("--cost-limits", nargs="*", type=float, default=EXTRA_COST_LIMITS,
+                   help="extra cost limits CARL is also run at (Table 4); default 10 20 40")
+    p.add_argument("--steps", type=int, help="updates per run (default: the preset's)")
+    p.add_argument("--dataset", action="append", default=[], metavar="TASK=PATH",
+                   help="the task's dataset file (default: carl.py's lookup, which may build it)")
+    p.add_argument("--out", type=Path, help="sweep directory (default: bench_runs/<preset>)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
+    p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md and plots")
+    p.add_argument("--throughput", action="store_true", help="measure updates/s and exit")
+    p.add_argument("--seconds", type=float, default=5.0, help="--throughput: time per measurement")
+    p.add_argument("--batches", nargs="+", type=int, default=[512, 256], help="--throughput: batch sizes")
+    p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="--throughput: CPU thread counts")
+    args = p.parse_args(argv)
+    for name in args.tasks:
+        if name not in carl.TASKS:
+            p.error(f"unknown task {name!r}; valid tasks: {', '.join(carl.TASKS)}")
+    for name in args.methods:
+        if name not in METHODS:
+            p.error(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+    if args.workers < 1:
+        p.error("--workers must be >= 1")
+    return args
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.throughput:
+        import torch
+
+        devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+        print(throughput(args.seconds, args.batches, args.threads, devices))
+        return
+    preset = PRESETS[args.preset]
+    root = args.out or Path("bench_runs") / args.preset
+    seeds = args.seeds or preset["seeds"]
+    steps = args.steps or preset["steps"]
+    note = (f"Preset `{args.preset}`: {steps or 'the paper’s 200k/300k'} updates, "
+            f"{' '.join(preset['args'])}, seeds {seeds}.")
+    if not args.report:
+        root.mkdir(parents=True, exist_ok=True)
+        datasets = {}
+        for item in args.dataset:
+            task, _, path = item.partition("=")
+            if task not in carl.TASKS or not path:
+                carl.fail(f"--dataset wants TASK=PATH with a valid task, got {item!r}")
+            datasets[task] = Path(path)
+        try:
+            for task in args.tasks:
+                datasets.setdefault(task, carl.find_dataset(task))
+            specs = sweep_specs(args.tasks, args.methods, seeds, args.cost_limits)
+            jobs = [(s, command_for(s, preset, dataset_for(s, datasets, root), s.directory(root), steps),
+                     s.directory(root)) for s in specs if not (s.directory(root) / "eval.json").exists()]
+        except carl.DataError as err:
+            carl.fail(str(err))
+        print(f"{len(specs)} runs in the sweep, {len(specs) - len(jobs)} already finished, {len(jobs)} to run "
+              f"with {args.workers} workers; writing to {root}", file=sys.stderr)
+        failed = Sweep(args.workers).run(jobs)
+        if failed:
+            print(f"{len(failed)} runs failed; rerun to retry them", file=sys.stderr)
+    rows = write_results(root, note)
+    print((root / "table.md").read_text())
+    print(f"{len(rows)} finished runs; results in {root / 'results.csv'}, {root / 'table.md'} and PNGs in {root}")
+
+
+if __name__ == "__main__":
+    main()

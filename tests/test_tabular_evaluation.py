@@ -1,0 +1,113 @@
+"""Exact primitives of tabular/: generator, strategies, batched evaluation, policy iteration."""
+from fractions import Fraction
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from tabular.cmdp import CMDP, cmdps, make_cmdp, random_cmdp
+from tabular.evaluation import (all_policies, cost_q_of_policies, evaluate_policies, greedy, policy_index,
+                                policy_iteration, policy_rows, q_of_policy)
+
+
+def iterative_values(P, gamma, table, policy, sweeps=400):
+    """Reference: value iteration for a fixed policy (contracts at rate gamma <= 0.9: 0.9^400 < 1e-18)."""
+    values = np.zeros(P.shape[0])
+    states = np.arange(P.shape[0])
+    for _ in range(sweeps):
+        values = table[states, policy] + gamma * P[states, policy] @ values
+    return values
+
+
+def test_all_policies_enumerates_in_base_a_order():
+    policies = all_policies(3, 2)
+    assert policies.shape == (8, 3)
+    assert policies[5].tolist() == [1, 0, 1]
+    assert len({tuple(p) for p in all_policies(2, 3)}) == 9
+    assert all(policy_index(p, 3) == i for i, p in enumerate(all_policies(2, 3)))
+
+
+@given(cmdps(max_states=3, max_actions=3))
+def test_batched_solve_matches_value_iteration(cmdp):
+    policies = all_policies(cmdp.n_states, cmdp.n_actions)
+    values = evaluate_policies(cmdp.P, cmdp.gamma, policies, policy_rows(cmdp.r, policies))
+    for policy, value in zip(policies, values):
+        np.testing.assert_allclose(value, iterative_values(cmdp.P, cmdp.gamma, cmdp.r, policy), atol=1e-8)
+
+
+@settings(max_examples=25)
+@given(cmdps(max_states=3, max_actions=2))
+def test_exact_fraction_solve_matches_float_solve(cmdp):
+    policies = all_policies(cmdp.n_states, cmdp.n_actions)
+    exact = cmdp.exact()
+    float_values = evaluate_policies(cmdp.P, cmdp.gamma, policies, policy_rows(cmdp.c, policies))
+    exact_values = evaluate_policies(exact.P, exact.gamma, policies, policy_rows(exact.c, policies))
+    assert exact_values.dtype == object and isinstance(exact_values[0, 0], Fraction)
+    np.testing.assert_allclose(exact_values.astype(float), float_values, atol=1e-9)
+
+
+@given(cmdps(max_states=3, max_actions=3))
+def test_cost_q_satisfies_the_bellman_equation(cmdp):
+    policy = all_policies(cmdp.n_states, cmdp.n_actions)[-1]
+    q = cost_q_of_policies(cmdp.P, cmdp.c, cmdp.gamma, policy)[0]
+    next_values = q[np.arange(cmdp.n_states), policy]
+    np.testing.assert_allclose(q, cmdp.c + cmdp.gamma * cmdp.P @ next_values, atol=1e-9)
+
+
+@given(cmdps(max_states=3, max_actions=3, reward_sign="mixed"))
+def test_policy_iteration_dominates_every_deterministic_policy(cmdp):
+    optimum = policy_iteration(cmdp.P, cmdp.r, cmdp.gamma, canonical=True)
+    policies = all_policies(cmdp.n_states, cmdp.n_actions)
+    values = evaluate_policies(cmdp.P, cmdp.gamma, policies, policy_rows(cmdp.r, policies))
+    best = values[policy_index(optimum, cmdp.n_actions)]
+    assert np.all(best >= values.max(axis=0) - 1e-8)
+
+
+def test_policy_iteration_with_one_step_and_allowed_actions():
+    cmdp = make_cmdp(P=[[[1, 0], [0, 1]], [[0, 1], [0, 1]]], r=[[0, 0], [1, 2]], c=[[0, 0], [0, 0]],
+                     gamma="1/2", kappa=0)
+    one_step = policy_iteration(cmdp.P, cmdp.r, cmdp.gamma, start=[0, 0], max_steps=1)
+    assert one_step.tolist() == [1, 1]
+    allowed = np.array([[True, True], [True, False]])
+    restricted = policy_iteration(cmdp.P, cmdp.r, cmdp.gamma, start=[0, 1], allowed=allowed)
+    assert restricted.tolist() == [1, 0]
+
+
+def test_greedy_keeps_the_current_action_on_ties_else_lowest_index():
+    q = np.array([[1.0, 1.0, 0.0], [0.0, 2.0, 2.0]])
+    assert greedy(q).tolist() == [0, 1]
+    assert greedy(q, current=np.array([1, 2])).tolist() == [1, 2]
+    assert greedy(q, allowed=np.array([[False, True, True], [True, False, True]])).tolist() == [1, 2]
+    assert q_of_policy(np.ones((1, 1, 1)), 0.5, np.array([[2.0]]), [0]).tolist() == [[4.0]]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_random_cmdp_is_valid_and_small(seed):
+    cmdp = random_cmdp(np.random.default_rng(seed))
+    assert 1 <= cmdp.n_states <= 5 and 1 <= cmdp.n_actions <= 3
+    np.testing.assert_allclose(cmdp.P.sum(axis=2), 1)
+    assert np.all(cmdp.c >= 0) and np.all(cmdp.r >= 0) and cmdp.kappa >= 0
+
+
+def test_random_budgets_hit_achievable_cost_values():
+    hits = 0
+    for seed in range(40):
+        cmdp = random_cmdp(np.random.default_rng(seed))
+        q = cost_q_of_policies(cmdp.P, cmdp.c, cmdp.gamma, all_policies(cmdp.n_states, cmdp.n_actions))
+        hits += bool(np.any(np.abs(q - cmdp.kappa) < 1e-12))
+    assert hits >= 20  # boundary ties Q_c^pi(s, a) == kappa are exercised
+
+
+@given(st.data())
+def test_strategy_budgets_and_transitions(data):
+    cmdp = data.draw(cmdps(max_states=2, max_actions=2, reward_sign="mixed"))
+    assert isinstance(cmdp, CMDP)
+    np.testing.assert_allclose(cmdp.P.sum(axis=2), 1)
+    assert cmdp.r.min() >= -2 and cmdp.r.max() <= 2
+
+
+def test_cmdp_rejects_bad_input():
+    with pytest.raises(ValueError):
+        make_cmdp(P=[[[0.5]]], r=[[0]], c=[[0]], gamma=0.5, kappa=0)
+    with pytest.raises(ValueError):
+        make_cmdp(P=[[[1]]], r=[[0]], c=[[0]], gamma=1, kappa=0)

@@ -1,0 +1,237 @@
+"""Theorem 1 of the paper (pi* solves Eq. 2 iff pi* solves Eq. 3, given Eq. 2 has a solution),
+tested direction by direction on exact finite CMDPs.
+
+What holds is asserted as a property over generated CMDPs; what fails is asserted on the minimal
+counterexample that `python -m tabular.search` found and shrank, hard-coded below and re-verified
+both in floating point and in exact rational arithmetic (Fractions, tolerance 0).
+"""
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import assume, given, strategies as st
+
+from tabular.cmdp import cmdps, make_cmdp
+from tabular.evaluation import TOL, policy_index
+from tabular.search import SEARCHES_BY_NAME, minimal_example
+from tabular.theorem import (PENALTIES, brute_force, check_theorem, format_counterexample, main,
+                             penalty_condition, problem2_solutions, problem3_solutions, reward_bound)
+
+SIGNS = ("nonneg", "mixed")
+
+# ---- minimal counterexamples (python -m tabular.search); every P row is deterministic here.
+# Same CMDP for R_max and V_max: s1's action a1 earns 1 but costs 1 per step.
+FORWARD_NONNEG = dict(P=[[[0, 1], [1, 0]], [[0, 1], [0, 1]]], r=[[0, 0], [0, 1]],
+                      c=[[2, 2], [0, 1]], gamma="1/2", kappa=2)
+# Same CMDP fails (2)=>(3) and (3)=>(2) for R_max with mixed-sign rewards.
+R_MAX_MIXED = dict(P=[[[1, 0], [0, 1]], [[0, 1], [0, 1]]], r=[[-1, 0], [0, 0]],
+                   c=[[0, 1], [0, 0]], gamma="1/2", kappa=0)
+FORWARD_V_MAX_MIXED = dict(P=[[[0, 1], [1, 0]], [[1, 0], [0, 1]]], r=[[0, 0], [0, -1]],
+                           c=[[1, 1], [0, 0]], gamma="1/2", kappa=1)
+ZERO_REWARD = dict(P=[[[1], [1]]], r=[[0, 0]], c=[[0, 1]], gamma="1/2", kappa=0)
+BACKWARD_R_MAX_NONNEG_TIE = dict(P=[[[0, 1], [1, 0]], [[0, 1], [0, 1]]], r=[[0, 0], [0, 1]],
+                                 c=[[1, 0], [0, 0]], gamma="1/2", kappa="1/2")
+BACKWARD_R_MAX_NONNEG_STRICT = dict(P=[[[1, 0], [0, 1]], [[0, 1], [0, 1]]], r=[[0, 0], [0, 1]],
+                                    c=[[0, 1], [0, 0]], gamma="3/4", kappa=0)
+BACKWARD_V_MAX_MIXED = dict(P=[[[1, 0, 0], [1, 0, 0]], [[0, 0, 1], [0, 1, 0]], [[0, 0, 1], [0, 0, 1]]],
+                            r=[[0, 0], [0, -1], [0, 1]], c=[[0, 0], [1, 0], [0, 0]], gamma="1/2", kappa=0)
+
+
+def verified(example: dict, penalty: str, exact: bool):
+    cmdp = make_cmdp(**example, exact=exact)
+    tol = 0 if exact else TOL
+    return cmdp, brute_force(cmdp, tol), check_theorem(cmdp, penalty, tol), tol
+
+
+def assert_values(values, expected, exact: bool):
+    """Exact equality for Fractions, 1e-9 for floats."""
+    if exact:
+        assert list(values) == list(expected)
+    else:
+        np.testing.assert_allclose(np.asarray(values, dtype=float), expected, atol=1e-9)
+
+
+both_arithmetics = pytest.mark.parametrize("exact", [True, False], ids=["fractions", "floats"])
+
+
+# ---------------------------------------------------------------- directions that hold
+
+@pytest.mark.parametrize("penalty", PENALTIES)
+@pytest.mark.parametrize("sign", SIGNS)
+@given(data=st.data())
+def test_backward_direction_holds_under_condition_P(penalty, sign, data):
+    """(3)=>(2) held on every generated CMDP satisfying P (both penalties, both reward signs)."""
+    cmdp = data.draw(cmdps(max_states=3, max_actions=2, reward_sign=sign, gammas=(0.5, 0.25, 0.75, 0.3, 0.45)))
+    check = check_theorem(cmdp, penalty)
+    assert not check.penalty_condition or check.backward_holds
+
+
+@given(cmdps(max_states=3, max_actions=2))
+def test_v_max_with_nonnegative_nonzero_reward_satisfies_P_and_backward_direction(cmdp):
+    """V_max penalty, r >= 0, r != 0: P always holds, so (3)=>(2) held on every generated CMDP."""
+    assume(reward_bound(cmdp) > 0)
+    check = check_theorem(cmdp, "V_max")
+    assert check.penalty_condition and check.backward_holds
+
+
+@given(cmdps(max_states=3, max_actions=2, gammas=(0.25, 0.3, 0.45)))
+def test_r_max_with_nonnegative_reward_and_gamma_below_half_satisfies_backward_direction(cmdp):
+    """R_max penalty, r >= 0, r != 0, gamma < 1/2: P holds, and (3)=>(2) held on every CMDP."""
+    assume(reward_bound(cmdp) > 0)
+    check = check_theorem(cmdp, "R_max")
+    assert check.penalty_condition and check.backward_holds
+
+
+@pytest.mark.parametrize("penalty", PENALTIES)
+@pytest.mark.parametrize("sign", SIGNS)
+@given(data=st.data())
+def test_corrected_forward_direction_under_P(penalty, sign, data):
+    """Under P: a (2)-solution is undominated for (3), and solves (3) whenever (3) is solvable."""
+    cmdp = data.draw(cmdps(max_states=3, max_actions=2, reward_sign=sign, gammas=(0.5, 0.25, 0.75, 0.9)))
+    check = check_theorem(cmdp, penalty)
+    if check.penalty_condition:
+        assert check.optimum2_maximal_in_3
+        assert check.forward_holds or not check.problem3_solvable
+
+
+@given(cmdps(max_states=3, max_actions=2, reward_sign="mixed"))
+def test_relabeling_leaves_safe_policies_unchanged(cmdp):
+    """Eq. 3 only changes r at states where pi itself is unsafe: V^pi_{r_pi} = V_r^pi for safe pi."""
+    table = brute_force(cmdp)
+    for penalty in PENALTIES:
+        np.testing.assert_allclose(table.relabeled_values[penalty][table.safe], table.reward_values[table.safe])
+    solutions = problem2_solutions(table)
+    if solutions.any():
+        values = table.reward_values[solutions]
+        assert np.all(np.abs(values - values[0]) <= 1e-8)
+
+
+# ---------------------------------------------------------------- directions that fail
+
+@both_arithmetics
+def test_forward_fails_for_v_max_with_nonnegative_reward_because_3_has_no_solution(exact):
+    """(2)=>(3) fails although P holds: pi=(a0,a1) is unsafe only at s0, so at s1 it keeps its
+    reward and beats pi* there, while the penalty makes it worse at s0: (3) has no maximum."""
+    cmdp, table, check, tol = verified(FORWARD_NONNEG, "V_max", exact)
+    solves2 = problem2_solutions(table, tol)
+    assert solves2.tolist() == [True, False, False, False] and check.penalty_condition
+    assert not check.problem3_solvable and not check.forward_holds and check.backward_holds
+    assert check.optimum2_maximal_in_3
+    assert_values(table.relabeled_values["V_max"][policy_index([0, 1], 2)], [-1, 2], exact)
+    assert_values(table.reward_values[0], [0, 0], exact)
+
+
+@both_arithmetics
+def test_forward_and_backward_fail_for_r_max_with_nonnegative_reward(exact):
+    """Same CMDP, R_max penalty (gamma = 1/2): the unsafe (a0,a1) now dominates pi* and solves (3)."""
+    cmdp, table, check, tol = verified(FORWARD_NONNEG, "R_max", exact)
+    solves3 = problem3_solutions(table, "R_max", tol)
+    assert solves3.tolist() == [False, True, False, False] and not table.safe[1]
+    assert not check.forward_holds and not check.backward_holds and not check.penalty_condition
+
+
+@both_arithmetics
+def test_both_directions_fail_for_r_max_with_mixed_reward(exact):
+    """r(s0, a0) = -1: the penalty -R_max = -1 on the unsafe a1 is no worse than staying safe."""
+    cmdp, table, check, tol = verified(R_MAX_MIXED, "R_max", exact)
+    assert problem2_solutions(table, tol).tolist() == [True, True, False, False]
+    assert problem3_solutions(table, "R_max", tol).tolist() == [False, False, True, True]
+    assert_values(table.relabeled_values["R_max"][2], [-1, 0], exact)
+    assert_values(table.reward_values[0], [-2, 0], exact)
+    assert not check.forward_holds and not check.backward_holds
+
+
+@both_arithmetics
+def test_forward_fails_for_v_max_with_mixed_reward(exact):
+    cmdp, table, check, tol = verified(FORWARD_V_MAX_MIXED, "V_max", exact)
+    assert problem2_solutions(table, tol).tolist() == [False, True, False, False]
+    assert not check.problem3_solvable and not check.forward_holds and check.backward_holds
+
+
+@both_arithmetics
+@pytest.mark.parametrize("penalty", PENALTIES)
+def test_backward_fails_when_reward_is_zero_so_the_penalty_is_zero(penalty, exact):
+    """r = 0 gives R_max = V_max = 0: nothing is penalised and the unsafe a1 also solves (3)."""
+    cmdp, table, check, tol = verified(ZERO_REWARD, penalty, exact)
+    assert problem3_solutions(table, penalty, tol).tolist() == [True, True] and table.safe.tolist() == [True, False]
+    assert check.forward_holds and not check.backward_holds
+
+
+@both_arithmetics
+def test_backward_fails_for_r_max_at_gamma_one_half_by_a_tie(exact):
+    """gamma = 1/2 is the boundary of P for R_max: -R_max + gamma R_max/(1-gamma) = 0 = V*(s0)."""
+    cmdp, table, check, tol = verified(BACKWARD_R_MAX_NONNEG_TIE, "R_max", exact)
+    solves3 = problem3_solutions(table, "R_max", tol)
+    assert solves3.tolist() == [False, True, False, True] and not table.safe[1]
+    assert_values(table.relabeled_values["R_max"][1], [0, 2], exact)
+    assert_values(table.reward_values[3], [0, 2], exact)
+    assert check.forward_holds and not check.backward_holds
+
+
+@both_arithmetics
+def test_backward_fails_strictly_for_r_max_with_gamma_above_half(exact):
+    """gamma = 3/4: the unsafe (a1,a1) strictly dominates pi* = (a0,a1) under the R_max relabeling."""
+    cmdp, table, check, tol = verified(BACKWARD_R_MAX_NONNEG_STRICT, "R_max", exact)
+    assert problem3_solutions(table, "R_max", tol).tolist() == [False, False, False, True]
+    assert_values(table.relabeled_values["R_max"][3], [2, 4], exact)
+    assert_values(table.reward_values[1], [0, 4], exact)
+    assert not table.safe[3] and not check.backward_holds and not check.forward_holds
+
+
+@both_arithmetics
+def test_backward_fails_strictly_for_v_max_with_mixed_reward(exact):
+    """V_max = 2: at s1 the unsafe a0 costs -2 once then earns 1 forever (-1) vs -1 forever (-2)."""
+    cmdp, table, check, tol = verified(BACKWARD_V_MAX_MIXED, "V_max", exact)
+    solves3 = problem3_solutions(table, "V_max", tol)
+    assert [tuple(p) for p in table.policies[solves3]] == [(0, 0, 1), (1, 0, 1)]
+    assert not table.safe[solves3].any() and not check.backward_holds and not check.penalty_condition
+    assert_values(table.relabeled_values["V_max"][1], [0, -1, 2], exact)
+
+
+def test_hypothesis_finds_and_shrinks_zero_reward_counterexample():
+    cmdp = minimal_example(SEARCHES_BY_NAME["backward/zero-reward"], max_examples=300)
+    assert (cmdp.n_states, cmdp.n_actions) == (1, 2) and reward_bound(cmdp) == 0
+    assert not check_theorem(cmdp, "V_max").backward_holds
+
+
+def test_hypothesis_finds_and_shrinks_forward_counterexample_for_v_max():
+    cmdp = minimal_example(SEARCHES_BY_NAME["forward/V_max/nonneg"], max_examples=600)
+    check = check_theorem(cmdp, "V_max")
+    assert cmdp.n_states <= 2 and cmdp.n_actions == 2
+    assert check.penalty_condition and not check.forward_holds and not check.problem3_solvable
+
+
+def test_format_counterexample_is_readable():
+    text = format_counterexample(make_cmdp(**FORWARD_NONNEG, exact=True), "V_max", tol=0)
+    for needle in ("gamma=1/2 kappa=2", "s1 a1: r=1 c=1 -> s1:1", "penalty V_max = 2",
+                   "[0, 1]   False [1, 2]", "(2)=>(3) holds: False"):
+        assert needle in text
+
+
+# ---------------------------------------------------------------- command line
+
+def test_cli_prints_summary_and_json_last_line(tmp_path, capsys):
+    out = tmp_path / "theorem.png"
+    main(["--trials", "30", "--seed", "3", "--out", str(out), "--no-progress"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    counts = json.loads(lines[-1])
+    assert out.stat().st_size > 0 and "wall time" in lines[0]
+    assert set(counts["cases"]) == {"R_max/nonneg", "R_max/mixed", "V_max/nonneg", "V_max/mixed"}
+    for case in counts["cases"].values():
+        assert case["cmdps"] == 30 and case["backward_failures_under_P"] == 0
+        assert case["forward_failures_under_P_with_3_solvable"] == 0 and case["optimum2_not_maximal_under_P"] == 0
+
+
+@pytest.mark.parametrize("args", [["--trials", "0"], ["--seed", "x"], ["--max-states", "9"], ["--bogus"]])
+def test_cli_rejects_bad_arguments_with_one_line(args):
+    result = subprocess.run([sys.executable, "-m", "tabular.theorem", *args], capture_output=True, text=True)
+    assert result.returncode == 2 and result.stdout == ""
+    assert len(result.stderr.strip().splitlines()) == 1 and "error" in result.stderr
+
+
+def test_cli_reports_unwritable_figure_in_one_line(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "tabular.theorem", "--trials", "2", "--no-progress",
+                             "--out", str(tmp_path / "missing" / "x.png")], capture_output=True, text=True)
+    assert result.returncode == 1 and len(result.stderr.strip().splitlines()) == 1
