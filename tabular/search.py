@@ -18,8 +18,7 @@ from hypothesis.errors import NoSuchExample
 from tabular.cmdp import CMDP, cmdps
 from tabular.evaluation import TOL, cost_q_of_policies, policy_iteration, q_of_policy
 from tabular.oscillation import VARIANTS_BY_NAME, Variant, relabeled_reward, run_iteration
-from tabular.theorem import (brute_force, check_theorem, format_counterexample, problem2_solutions,
-                             problem3_solutions, reward_bound)
+from tabular.theorem import backward_failure_is_strict, check_theorem, format_counterexample, reward_bound
 
 
 def search_settings(max_examples: int) -> settings:
@@ -53,17 +52,6 @@ def backward_fails(penalty: str, strict: bool = False, zero_reward: bool = False
             return False
         return not strict or backward_failure_is_strict(cmdp, penalty)
     return condition
-
-
-def backward_failure_is_strict(cmdp: CMDP, penalty: str, tol: float = TOL) -> bool:
-    """Some unsafe (3)-solution has V^pi_{r_pi} > V_r^{pi*} + tol at some state."""
-    table = brute_force(cmdp, tol)
-    solves2, solves3 = problem2_solutions(table, tol), problem3_solutions(table, penalty, tol)
-    if not solves2.any():
-        return False
-    optimum = table.reward_values[np.argmax(solves2)]
-    offenders = solves3 & ~solves2
-    return bool(np.any(table.relabeled_values[penalty][offenders] > optimum + tol))
 
 
 def solve_margin(cmdp: CMDP, variant: Variant, policy) -> float:

@@ -135,6 +135,18 @@ def check_theorem(cmdp: CMDP, penalty: str, tol: float = TOL, table: PolicyTable
     )
 
 
+def backward_failure_is_strict(cmdp: CMDP, penalty: str, tol: float = TOL, table: PolicyTable | None = None) -> bool:
+    """(3)=>(2) fails by more than a tie: some (3)-solution that does not solve (2) (hence is
+    unsafe) has V^pi_{r_pi} > V_r^{pi*} + tol at some state."""
+    table = brute_force(cmdp, tol) if table is None else table
+    solves2, solves3 = problem2_solutions(table, tol), problem3_solutions(table, penalty, tol)
+    if not solves2.any():
+        return False
+    optimum = table.reward_values[np.argmax(solves2)]
+    offenders = solves3 & ~solves2
+    return bool(np.any(table.relabeled_values[penalty][offenders] > optimum + tol))
+
+
 # ---------------------------------------------------------------- readable counterexamples
 
 def _fmt(x) -> str:
@@ -179,13 +191,14 @@ def format_counterexample(cmdp: CMDP, penalty: str, tol: float = TOL, max_rows: 
 
 def empty_case_counts() -> dict:
     keys = ("cmdps", "safe_policy_exists", "problem2_solvable", "problem3_solvable",
-            "both_solvable", "forward_failures", "backward_failures", "penalty_condition",
+            "both_solvable", "forward_failures", "forward_failures_3_unsolvable", "backward_failures",
+            "backward_failures_zero_reward", "backward_failures_strict", "penalty_condition",
             "backward_failures_under_P", "forward_failures_under_P_with_3_solvable",
             "optimum2_not_maximal_under_P")
     return dict.fromkeys(keys, 0)
 
 
-def add_check(counts: dict, check: TheoremCheck) -> None:
+def add_check(counts: dict, check: TheoremCheck, cmdp: CMDP, penalty: str, table: PolicyTable) -> None:
     P = check.penalty_condition
     counts["cmdps"] += 1
     counts["safe_policy_exists"] += check.safe_policy_exists
@@ -193,7 +206,11 @@ def add_check(counts: dict, check: TheoremCheck) -> None:
     counts["problem3_solvable"] += check.problem3_solvable
     counts["both_solvable"] += check.problem2_solvable and check.problem3_solvable
     counts["forward_failures"] += not check.forward_holds
+    counts["forward_failures_3_unsolvable"] += not check.forward_holds and not check.problem3_solvable
     counts["backward_failures"] += not check.backward_holds
+    if not check.backward_holds:
+        counts["backward_failures_zero_reward"] += bool(reward_bound(cmdp) == 0)
+        counts["backward_failures_strict"] += backward_failure_is_strict(cmdp, penalty, table=table)
     counts["penalty_condition"] += P
     counts["backward_failures_under_P"] += P and not check.backward_holds
     counts["forward_failures_under_P_with_3_solvable"] += P and check.problem3_solvable and not check.forward_holds
@@ -218,7 +235,7 @@ def run_trials(trials: int, seed: int, max_states: int = 5, max_actions: int = 3
             for penalty in PENALTIES:
                 case = f"{penalty}/{sign}"
                 check = check_theorem(cmdp, penalty, table=table)
-                add_check(counts[case], check)
+                add_check(counts[case], check, cmdp, penalty, table)
                 for direction, holds in (("forward", check.forward_holds), ("backward", check.backward_holds)):
                     size = cmdp.n_states * cmdp.n_actions
                     if not holds and size < examples.get((case, direction), (np.inf,))[0]:
@@ -227,13 +244,15 @@ def run_trials(trials: int, seed: int, max_states: int = 5, max_actions: int = 3
 
 
 def summary_lines(counts: dict) -> list[str]:
-    lines = ["case            CMDPs  (2)solv (3)solv  (2)=>(3) fails  (3)=>(2) fails  P holds  "
-             "violations of the corrected theorem"]
+    lines = ["case          CMDPs  safe-pi (2)solv (3)solv | (2)=>(3) fails [(3) unsolv] | "
+             "(3)=>(2) fails [r=0, strict] | P holds | corrected-theorem violations"]
     for case, n in counts.items():
         corrected = (n["backward_failures_under_P"] + n["forward_failures_under_P_with_3_solvable"]
                      + n["optimum2_not_maximal_under_P"])
-        lines.append(f"{case:15} {n['cmdps']:6} {n['problem2_solvable']:7} {n['problem3_solvable']:7} "
-                     f"{n['forward_failures']:15} {n['backward_failures']:15} {n['penalty_condition']:8} {corrected}")
+        forward = f"{n['forward_failures']} [{n['forward_failures_3_unsolvable']}]"
+        backward = f"{n['backward_failures']} [{n['backward_failures_zero_reward']}, {n['backward_failures_strict']}]"
+        lines.append(f"{case:13} {n['cmdps']:6} {n['safe_policy_exists']:7} {n['problem2_solvable']:7} "
+                     f"{n['problem3_solvable']:7} | {forward:27} | {backward:28} | {n['penalty_condition']:7} | {corrected}")
     return lines
 
 
