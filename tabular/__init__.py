@@ -2,6 +2,6 @@
 
 Modules: cmdp (container, generator, hypothesis strategies), evaluation (exact evaluation,
 Q-functions, policy iteration, enumeration), theorem (problems 2 and 3, both directions of
-Theorem 1, CLI), oscillation (evaluate-relabel-solve iteration, cycle detection, CLI), cli
-(shared command-line plumbing). See tabular/README.md for the results.
+Theorem 1, CLI), oscillation (evaluate-relabel-solve iteration, cycle detection, CLI), search
+(hypothesis searches for minimal counterexamples, CLI), cli (shared command-line plumbing). See tabular/README.md for the results.
 """

@@ -227,9 +227,9 @@ def run_trials(trials: int, seed: int, max_states: int = 5, max_actions: int = 3
             if result.kind == "cycle" and size < cycling.get(variant.name, (np.inf,))[0]:
                 cycling[variant.name] = (size, trial, result.period)
     for variant_counts in counts.values():
-        solvable = variant_counts.pop("sum_relative_gap")
+        gap_sum = variant_counts.pop("sum_relative_gap")
         denominator = variant_counts["fixed_safe_problem2_solvable"]
-        variant_counts["mean_relative_gap"] = round(solvable / denominator, 6) if denominator else None
+        variant_counts["mean_relative_gap"] = round(gap_sum / denominator, 6) if denominator else None
         variant_counts["max_relative_gap"] = round(variant_counts["max_relative_gap"], 6)
     return counts, cycling
 
@@ -251,24 +251,22 @@ def plot(counts: dict):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    parts = [("fixed_safe_optimal", "fixed, safe, (2)-optimal"),
-             ("fixed_safe_other", "fixed, safe, not (2)-optimal / (2) unsolvable"),
-             ("fixed_unsafe", "fixed, unsafe"), ("cycle", "cycle"), ("undecided", "undecided")]
+    parts = [("fixed, safe, (2)-optimal", lambda n: n["fixed_safe_optimal"]),
+             ("fixed, safe, not (2)-optimal or (2) unsolvable", lambda n: n["fixed_safe"] - n["fixed_safe_optimal"]),
+             ("fixed, unsafe, a safe policy exists", lambda n: n["fixed_unsafe_though_safe_policy_exists"]),
+             ("fixed, unsafe, no safe policy", lambda n: n["fixed_unsafe"] - n["fixed_unsafe_though_safe_policy_exists"]),
+             ("cycle", lambda n: n["cycle"]), ("undecided", lambda n: n["undecided"])]
     names = list(counts)
     figure, axis = plt.subplots(figsize=(9, 0.45 * len(names) + 1.5))
     left = np.zeros(len(names))
-    for key, label in parts:
-        if key == "fixed_safe_other":
-            sizes = [counts[v]["fixed_safe"] - counts[v]["fixed_safe_optimal"] for v in names]
-        else:
-            sizes = [counts[v][key] for v in names]
-        fractions = np.array(sizes) / np.array([counts[v]["cmdps"] for v in names])
+    for label, size in parts:
+        fractions = np.array([size(counts[v]) / counts[v]["cmdps"] for v in names])
         axis.barh(names, fractions, left=left, label=label)
         left += fractions
     axis.invert_yaxis()
     axis.set_xlabel("fraction of random CMDPs")
     axis.set_title("§5.1 iteration: where it ends (exact, random CMDPs, r >= 0)")
-    axis.legend(fontsize=7, loc="lower right")
+    axis.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3)
     return figure
 
 

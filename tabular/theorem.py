@@ -256,22 +256,37 @@ def summary_lines(counts: dict) -> list[str]:
     return lines
 
 
+def _grouped_bars(axis, counts: dict, metrics: list, denominator: str) -> None:
+    width = 0.8 / len(metrics)
+    tallest = 0.0
+    for k, (key, label) in enumerate(metrics):
+        sizes = [counts[case][key] for case in CASES]
+        fractions = [size / max(1, counts[case][denominator]) for size, case in zip(sizes, CASES)]
+        bars = axis.bar(np.arange(len(CASES)) + k * width, fractions, width, label=label)
+        axis.bar_label(bars, labels=[str(size) for size in sizes], fontsize=7)
+        tallest = max(tallest, *fractions)
+    axis.set_ylim(0, 1.4 * tallest if tallest > 0 else 1)
+    axis.set_xticks(np.arange(len(CASES)) + 0.4 - width / 2, CASES, fontsize=8)
+    axis.legend(fontsize=7, loc="upper left")
+
+
 def plot(counts: dict):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    metrics = [("problem2_solvable", "(2) has a solution"), ("problem3_solvable", "(3) has a solution"),
-               ("forward_failures", "(2)=>(3) fails"), ("backward_failures", "(3)=>(2) fails")]
-    figure, axis = plt.subplots(figsize=(9, 4))
-    width = 0.8 / len(metrics)
-    for k, (key, label) in enumerate(metrics):
-        fractions = [counts[case][key] / counts[case]["cmdps"] for case in CASES]
-        axis.bar(np.arange(len(CASES)) + k * width, fractions, width, label=label)
-    axis.set_xticks(np.arange(len(CASES)) + 0.4 - width / 2, CASES)
-    axis.set_ylabel("fraction of random CMDPs")
-    axis.set_title("Theorem 1 on random finite CMDPs (exact brute force)")
-    axis.legend(fontsize=8)
+    figure, (left, right) = plt.subplots(1, 2, figsize=(12, 4))
+    _grouped_bars(left, counts, [("safe_policy_exists", "a point-wise safe policy exists"),
+                                 ("problem2_solvable", "(2) has a point-wise maximum"),
+                                 ("problem3_solvable", "(3) has a point-wise maximum")], "cmdps")
+    left.set_ylabel("fraction of random CMDPs (bar labels: counts)")
+    left.set_title("existence of solutions")
+    _grouped_bars(right, counts, [("forward_failures", "(2)=>(3) fails"),
+                                  ("backward_failures", "(3)=>(2) fails"),
+                                  ("backward_failures_zero_reward", "(3)=>(2) fails with r = 0")],
+                  "problem2_solvable")
+    right.set_ylabel("fraction of CMDPs where (2) is solvable")
+    right.set_title("Theorem 1 directions (exact brute force)")
     return figure
 
 

@@ -1,7 +1,12 @@
 """Shared test settings: hypothesis runs derandomized with bounded examples so CI is repeatable."""
 import os
+from pathlib import Path
 
+import h5py
+import numpy as np
 from hypothesis import HealthCheck, settings
+
+import carl
 
 settings.register_profile(
     "ci", derandomize=True, max_examples=60, deadline=None,
@@ -9,3 +14,20 @@ settings.register_profile(
 )
 settings.register_profile("dev", max_examples=200, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def write_dataset(path: Path, n: int = 600, seed: int = 0, task: carl.Task = carl.TASKS["CarRun"], **override) -> Path:
+    """A tiny random file in DSRL's layout; `override` replaces or (with None) deletes keys."""
+    rng = np.random.default_rng(seed)
+    data = {
+        "observations": rng.normal(size=(n, task.obs_dim)), "next_observations": rng.normal(size=(n, task.obs_dim)),
+        "actions": rng.uniform(-1, 1, size=(n, task.act_dim)), "rewards": rng.uniform(0, 3, size=n),
+        "costs": (rng.uniform(size=n) < 0.2).astype(float), "terminals": np.zeros(n),
+        "timeouts": (np.arange(n) % task.max_steps == task.max_steps - 1).astype(float),
+    }
+    data |= override
+    with h5py.File(path, "w") as f:
+        for key, value in data.items():
+            if value is not None:
+                f[key] = value
+    return path

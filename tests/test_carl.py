@@ -17,27 +17,11 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import carl
+from conftest import write_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 CAR_RUN = carl.TASKS["CarRun"]
 SMALL = ["--hidden", "32", "--batch-size", "64", "--log-every", "50", "--eval-episodes", "1", "--threads", "1"]
-
-
-def write_dataset(path: Path, n: int = 600, seed: int = 0, task: carl.Task = CAR_RUN, **override) -> Path:
-    """A tiny random file in DSRL's layout; `override` replaces or (with None) deletes keys."""
-    rng = np.random.default_rng(seed)
-    data = {
-        "observations": rng.normal(size=(n, task.obs_dim)), "next_observations": rng.normal(size=(n, task.obs_dim)),
-        "actions": rng.uniform(-1, 1, size=(n, task.act_dim)), "rewards": rng.uniform(0, 3, size=n),
-        "costs": (rng.uniform(size=n) < 0.2).astype(float), "terminals": np.zeros(n),
-        "timeouts": (np.arange(n) % task.max_steps == task.max_steps - 1).astype(float),
-    }
-    data |= override
-    with h5py.File(path, "w") as f:
-        for key, value in data.items():
-            if value is not None:
-                f[key] = value
-    return path
 
 
 @pytest.fixture

@@ -1,0 +1,74 @@
+"""Tests of bench.py and baselines.py: a tiny sweep end to end, resuming it, the table's marks, throughput."""
+import csv
+
+import numpy as np
+import pytest
+
+import baselines
+import bench
+import carl
+from conftest import write_dataset
+
+
+def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
+    dataset = write_dataset(tmp_path / "tiny.hdf5")
+    out = tmp_path / "sweep"
+    argv = ["--preset", "smoke", "--methods", "CARL", "TD3-BC-Lag", "CARL-unsafe-data", "--cost-limits", "10",
+            "--dataset", f"CarRun={dataset}", "--out", str(out), "--steps", "100"]
+    bench.main(argv)
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert sorted((r["method"], float(r["cost_limit"])) for r in rows) == [
+        ("CARL", 5.0), ("CARL", 10.0), ("CARL-unsafe-data", 5.0), ("TD3-BC-Lag", 5.0)]
+    assert all(int(r["steps"]) == 100 for r in rows)
+    table = (out / "table.md").read_text()
+    assert "| CarRun (1 seeds) |" in table and "CARL at each cost limit" in table
+    for name in ("learning_curves_CarRun.png", "cost_limits_CarRun.png", "episodes_CarRun.png"):
+        assert (out / name).stat().st_size > 1000
+    unsafe_file = out / "CarRun" / "data" / "unsafe_kappa5.hdf5"
+    unsafe = carl.load_dataset(unsafe_file, carl.TASKS["CarRun"])
+    assert all(unsafe["costs"][a:b].sum() > 5 for a, b in carl.episode_bounds(unsafe))
+    capsys.readouterr()
+    bench.main(argv)
+    assert "4 already finished, 0 to run" in capsys.readouterr().err
+
+
+def row(method, reward, cost, seed=10):
+    return {"task": "CarRun", "method": method, "cost_limit": 5.0, "seed": seed, "norm_reward": reward,
+            "norm_cost": cost, "data_source": "test"}
+
+
+def test_table_marks_best_safe_and_unsafe():
+    rows = [row("CARL", 0.6, 0.5), row("CARL", 0.8, 0.9, seed=20), row("TD3-BC", 0.9, 3.0), row("BC-Safe", 0.5, 0.2)]
+    table = bench.results_table(rows, "note")
+    line = next(l for l in table.splitlines() if l.startswith("| CarRun"))
+    assert "**0.70 ± 0.10**" in line  # CARL: best mean reward among the safe methods
+    assert "*0.90 ± 0.00* †" in line  # TD3-BC: unsafe
+    assert "| 0.50 ± 0.00 |" in line  # BC-Safe: safe, not best
+
+
+def test_filter_episodes_keeps_whole_episodes():
+    data = {k: np.zeros(6, dtype=np.float32) for k in carl.DSRL_KEYS}
+    data["timeouts"][[1, 3, 5]] = 1
+    data["costs"][[2, 3]] = 1
+    kept = baselines.filter_episodes(data, lambda episode_return, episode_cost: episode_cost > 0)
+    assert len(kept["costs"]) == 2 and kept["costs"].sum() == 2
+
+
+def test_bc_safe_refuses_data_without_safe_episodes(tmp_path):
+    dataset = write_dataset(tmp_path / "tiny.hdf5", costs=np.ones(600))
+    with pytest.raises(SystemExit) as exit_info:
+        baselines.main(["--method", "bc-safe", "--dataset", str(dataset), "--out", str(tmp_path / "r")])
+    assert exit_info.value.code == 2
+
+
+def test_throughput_table_has_a_row_per_setting():
+    table = bench.throughput(seconds=0.2, batches=[32], threads=[1], devices=["cpu"])
+    lines = table.splitlines()
+    assert len(lines) == 3 and lines[2].startswith("| cpu | 1 | 32 |")
+    rate, reference_rate = (float(x) for x in lines[2].split("|")[4:6])
+    assert rate > 0 and reference_rate > 0
+
+
+def test_gflop_count_matches_the_fact_sheet_scale():
+    # CarRun at batch 512: about 1.2 GFLOP of matmul work per update with a single cost critic
+    assert bench.update_gflop(512, 7, 2, 256) == pytest.approx(1.15, abs=0.05)
