@@ -574,16 +574,18 @@ class Run:
     learner: Learner
     generator: torch.Generator
     step: int = 0
+    train_time: float = 0.0  # seconds spent in train() so far, across resumes
 
     def checkpoint(self) -> dict:
-        return {"config": dataclasses.asdict(self.cfg), "step": self.step, "learner": self.learner.state_dict(),
+        return {"config": dataclasses.asdict(self.cfg), "step": self.step, "train_time": self.train_time,
+                "learner": self.learner.state_dict(),
                 "actor": self.learner.actor.state_dict(),
                 "obs_mean": self.buffer.obs_mean, "obs_std": self.buffer.obs_std,
                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "version": __version__}
 
     def restore(self, state: dict) -> None:
-        self.step = state["step"]
+        self.step, self.train_time = state["step"], state["train_time"]
         self.learner.load_state_dict(state["learner"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
@@ -659,7 +661,12 @@ def train(run: Run, out: Path) -> dict:
     cfg, total = run.cfg, run.cfg.steps or run.task.default_steps
     log = MetricLog(out / "progress.csv", run.step, getattr(run.learner, "extra_metrics", ()))
     sample = lambda: run.buffer.sample(cfg.batch_size)  # noqa: E731
-    start = time.time()
+    start = time.time() - run.train_time
+
+    def save() -> None:
+        run.train_time = time.time() - start
+        save_atomic(run.checkpoint(), out / "checkpoint.pt")
+
     bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True,
                mininterval=0.5 if sys.stderr.isatty() else 30)
     try:
@@ -674,14 +681,14 @@ def train(run: Run, out: Path) -> dict:
             if (run.step % cfg.log_every == 0 or evaluation is not None) and run.step < total:
                 log.write(run.step, time.time() - start, evaluation)
             if run.step % cfg.checkpoint_every == 0:
-                save_atomic(run.checkpoint(), out / "checkpoint.pt")
+                save()
     except KeyboardInterrupt:
         bar.close()
-        save_atomic(run.checkpoint(), out / "checkpoint.pt")
+        save()
         print(f"\ninterrupted at step {run.step}; checkpoint saved, continue with --resume {out}", file=sys.stderr)
         raise SystemExit(130)
     bar.close()
-    save_atomic(run.checkpoint(), out / "checkpoint.pt")
+    save()
     final = evaluate(run.policy(), run.task, run.kappa, cfg.eval_episodes, seed=cfg.seed + 10**6)
     log.write(run.step, time.time() - start, final)
     return final
