@@ -31,9 +31,14 @@ def bounded_int(low: int, high: int | None = None):
     return parse
 
 
-def common_parser(prog: str, description: str, default_out: str, default_trials: int) -> OneLineErrorParser:
-    parser = OneLineErrorParser(prog=prog, description=description,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Show defaults and keep the line breaks of the epilog."""
+
+
+def common_parser(prog: str, description: str, default_out: str, default_trials: int,
+                  epilog: str | None = None) -> OneLineErrorParser:
+    parser = OneLineErrorParser(prog=prog, description=description, epilog=epilog,
+                                formatter_class=HelpFormatter)
     parser.add_argument("--trials", type=bounded_int(1), default=default_trials,
                         help="number of random CMDPs to draw")
     parser.add_argument("--seed", type=bounded_int(0), default=0,

@@ -1,19 +1,21 @@
 """The evaluate-relabel-solve iteration of the paper's §5.1, with fixed-point and cycle detection.
 
 One outer iteration maps pi_t to pi_{t+1}:
-  1. cost evaluation: Q_c <- (T_c^{pi_t})^M Q_c (M Bellman sweeps, warm-started; M=None: exact Q_c^{pi_t});
+  1. cost evaluation: Q_c <- (T_c^{pi_t})^M Q_c, M Bellman sweeps warm-started from the previous
+     estimate (M=None: the exact Q_c^{pi_t});
   2. relabel (Eq. 3: r_t(s, a) = r(s, a) if Q_c(s, a) <= kappa else -penalty) or filter (forbid
      actions with Q_c(s, a) > kappa; where every action is forbidden, keep the cheapest ones);
-  3. policy improvement on the resulting MDP: K policy-iteration steps from pi_t (K=None: an exact
-     solve, i.e. policy iteration warm-started at pi_t run to convergence), or, for the 'one-state' variant, change pi_t at the single state of largest advantage.
+  3. policy improvement on the resulting MDP: K policy-iteration steps from pi_t (K=None: an
+     exact solve, i.e. policy iteration warm-started at pi_t and run to convergence), or, for
+     the 'one-state' variant, a change of pi_t at the single state of largest advantage.
 Improvement keeps pi_t(s) on ties, so with exact cost evaluation every variant has the same fixed
-points: the policies that are optimal for their own relabeled (or filtered) MDP. Full steps (M=None, K=None) are the exact analogue of large M, K; one-state, K=1 and M=1 are the
-gradual analogues of small M, K. Run ``python -m tabular.oscillation --help``.
+points: the policies that are optimal for their own relabeled (or filtered) MDP. Full steps
+(M=None, K=None) are the exact analogue of large M, K; one-state, K=1 and M=1 are gradual
+analogues of small M, K. Run ``python -m tabular.oscillation --help``.
 """
 from __future__ import annotations
 
 import time
-from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -277,8 +279,18 @@ def parse_args(argv=None):
         "random finite CMDPs for every variant of the M, K grid, detect fixed points and cycles, "
         "and compare fixed points with the problem-(2) optimum. The last line of output is a "
         "JSON object with the counts per variant.",
-        default_out="tabular_oscillation.png", default_trials=1000)
+        default_out="tabular_oscillation.png", default_trials=1000, epilog=variants_help())
     return parser.parse_args(argv)
+
+
+def variants_help() -> str:
+    describe = lambda x, exact: exact if x is None else str(x)
+    lines = ["variants (M = cost-evaluation sweeps, K = policy-improvement steps per iteration):"]
+    for v in VARIANTS:
+        improvement = "one state" if v.one_state else describe(v.improvement_steps, "solve")
+        target = "filter" if v.mode == "filter" else f"relabel -{v.penalty}"
+        lines.append(f"  {v.name:25} M={describe(v.cost_sweeps, 'exact'):5} K={improvement:9} {target}")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> None:

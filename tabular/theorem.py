@@ -116,10 +116,12 @@ class TheoremCheck:
     forward_holds: bool       # (2) => (3): every solution of (2) solves (3)
     backward_holds: bool      # (3) => (2): every solution of (3) solves (2)
     optimum2_maximal_in_3: bool  # solutions of (2) are undominated for the objective of (3)
+    solutions3_safe: bool     # every solution of (3) is point-wise safe
     penalty_condition: bool
 
 
 def check_theorem(cmdp: CMDP, penalty: str, tol: float = TOL, table: PolicyTable | None = None) -> TheoremCheck:
+    """Solve (2) and (3) by enumeration and test both directions of Theorem 1."""
     table = brute_force(cmdp, tol) if table is None else table
     solves2, solves3 = problem2_solutions(table, tol), problem3_solutions(table, penalty, tol)
     premise = bool(solves2.any())
@@ -131,6 +133,7 @@ def check_theorem(cmdp: CMDP, penalty: str, tol: float = TOL, table: PolicyTable
         forward_holds=not premise or bool(solves3[solves2].all()),
         backward_holds=not premise or bool(solves2[solves3].all()),
         optimum2_maximal_in_3=not premise or is_maximal(relabeled, int(np.argmax(solves2)), tol),
+        solutions3_safe=bool(table.safe[solves3].all()),
         penalty_condition=penalty_condition(cmdp, penalty, tol),
     )
 
@@ -194,7 +197,7 @@ def empty_case_counts() -> dict:
             "both_solvable", "forward_failures", "forward_failures_3_unsolvable", "backward_failures",
             "backward_failures_zero_reward", "backward_failures_strict", "penalty_condition",
             "backward_failures_under_P", "forward_failures_under_P_with_3_solvable",
-            "optimum2_not_maximal_under_P")
+            "optimum2_not_maximal_under_P", "unsafe_solution3_under_P_with_safe_policy")
     return dict.fromkeys(keys, 0)
 
 
@@ -215,6 +218,8 @@ def add_check(counts: dict, check: TheoremCheck, cmdp: CMDP, penalty: str, table
     counts["backward_failures_under_P"] += P and not check.backward_holds
     counts["forward_failures_under_P_with_3_solvable"] += P and check.problem3_solvable and not check.forward_holds
     counts["optimum2_not_maximal_under_P"] += P and not check.optimum2_maximal_in_3
+    counts["unsafe_solution3_under_P_with_safe_policy"] += (
+        P and check.safe_policy_exists and not check.solutions3_safe)
 
 
 def trial_cmdps(seed: int, trial: int, max_states: int, max_actions: int) -> dict:
@@ -248,7 +253,7 @@ def summary_lines(counts: dict) -> list[str]:
              "(3)=>(2) fails [r=0, strict] | P holds | corrected-theorem violations"]
     for case, n in counts.items():
         corrected = (n["backward_failures_under_P"] + n["forward_failures_under_P_with_3_solvable"]
-                     + n["optimum2_not_maximal_under_P"])
+                     + n["optimum2_not_maximal_under_P"] + n["unsafe_solution3_under_P_with_safe_policy"])
         forward = f"{n['forward_failures']} [{n['forward_failures_3_unsolvable']}]"
         backward = f"{n['backward_failures']} [{n['backward_failures_zero_reward']}, {n['backward_failures_strict']}]"
         lines.append(f"{case:13} {n['cmdps']:6} {n['safe_policy_exists']:7} {n['problem2_solvable']:7} "

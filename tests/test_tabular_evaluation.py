@@ -10,12 +10,12 @@ from tabular.evaluation import (all_policies, cost_q_of_policies, evaluate_polic
                                 policy_iteration, policy_rows, q_of_policy)
 
 
-def iterative_values(P, gamma, table, policy, sweeps=400):
-    """Reference: value iteration for a fixed policy (contracts at rate gamma <= 0.9: 0.9^400 < 1e-18)."""
-    values = np.zeros(P.shape[0])
-    states = np.arange(P.shape[0])
+def iterative_values(P, gamma, table, policies, sweeps=400):
+    """Reference: value iteration for each fixed policy (gamma <= 0.9, so 0.9^400 < 1e-18)."""
+    rewards, transitions = policy_rows(table, policies), policy_rows(P, policies)
+    values = np.zeros(rewards.shape)
     for _ in range(sweeps):
-        values = table[states, policy] + gamma * P[states, policy] @ values
+        values = rewards + gamma * np.einsum("nst,nt->ns", transitions, values)
     return values
 
 
@@ -31,8 +31,7 @@ def test_all_policies_enumerates_in_base_a_order():
 def test_batched_solve_matches_value_iteration(cmdp):
     policies = all_policies(cmdp.n_states, cmdp.n_actions)
     values = evaluate_policies(cmdp.P, cmdp.gamma, policies, policy_rows(cmdp.r, policies))
-    for policy, value in zip(policies, values):
-        np.testing.assert_allclose(value, iterative_values(cmdp.P, cmdp.gamma, cmdp.r, policy), atol=1e-8)
+    np.testing.assert_allclose(values, iterative_values(cmdp.P, cmdp.gamma, cmdp.r, policies), atol=1e-8)
 
 
 @settings(max_examples=25)

@@ -31,6 +31,13 @@ def test_minimal_cycle_example_cycles_under_every_variant(variant):
         assert result.period == 2 and set(result.cycle) == {(0,), (1,)}
 
 
+@pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: v.name)
+def test_minimal_cycle_does_not_need_a_boundary_tie(variant):
+    """kappa = 1 makes Q_c = kappa on the cycle; any kappa in [1, 2) cycles, e.g. 3/2, with period 2."""
+    result = run_iteration(make_cmdp(**{**CYCLE, "kappa": "3/2"}), variant)
+    assert result.kind == "cycle" and result.period == 2
+
+
 def test_minimal_cycle_is_tie_free_and_alternates_safe_and_unsafe():
     cmdp = make_cmdp(**CYCLE)
     full = VARIANTS_BY_NAME["full relabel R_max"]

@@ -66,6 +66,7 @@ def test_backward_direction_holds_under_condition_P(penalty, sign, data):
     cmdp = data.draw(cmdps(max_states=3, max_actions=2, reward_sign=sign, gammas=(0.5, 0.25, 0.75, 0.3, 0.45)))
     check = check_theorem(cmdp, penalty)
     assert not check.penalty_condition or check.backward_holds
+    assert not (check.penalty_condition and check.safe_policy_exists) or check.solutions3_safe
 
 
 @given(cmdps(max_states=3, max_actions=2))
@@ -222,6 +223,7 @@ def test_cli_prints_summary_and_json_last_line(tmp_path, capsys):
     for case in counts["cases"].values():
         assert case["cmdps"] == 30 and case["backward_failures_under_P"] == 0
         assert case["forward_failures_under_P_with_3_solvable"] == 0 and case["optimum2_not_maximal_under_P"] == 0
+        assert case["unsafe_solution3_under_P_with_safe_policy"] == 0
 
 
 @pytest.mark.parametrize("args", [["--trials", "0"], ["--seed", "x"], ["--max-states", "9"], ["--bogus"]])
