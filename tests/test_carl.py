@@ -144,40 +144,59 @@ def test_fqe_converges_to_closed_form_cost_to_go():
     np.testing.assert_allclose(predicted, expected, atol=0.1)
 
 
+class Recorder(ZeroPolicy):
+    """A backbone that keeps the last batch it was given."""
+
+    def __init__(self):
+        self.seen = {}
+
+    def update(self, batch):
+        self.seen = batch
+        return {}
+
+
 def test_carl_update_relabels_with_the_fqe_forward():
     """M = K = 1: the relabel uses the Q_c(s, a) of the FQE step and the backbone gets the relabeled batch."""
     batch, _ = chain_dataset()
-    seen = {}
-
-    class Recorder(ZeroPolicy):
-        def update(self, b):
-            seen.update(b)
-            return {}
-
+    backbone = Recorder()
     cfg = carl.Config(hidden=16)
-    learner = carl.CARL(Recorder(), obs_dim=7, act_dim=2, cfg=cfg, device=torch.device("cpu"), threshold=0.0,
+    learner = carl.CARL(backbone, obs_dim=7, act_dim=2, cfg=cfg, device=torch.device("cpu"), threshold=0.0,
                         penalty=7.0)
     cost_q_before = learner.cost_q(batch)
     metrics = learner.update(lambda: batch)
     expected = torch.where(cost_q_before <= 0.0, batch["rewards"], torch.tensor(-7.0))
-    torch.testing.assert_close(seen["rewards"], expected)
+    torch.testing.assert_close(backbone.seen["rewards"], expected)
     assert float(metrics["relabeled"]) == pytest.approx(float((cost_q_before > 0).float().mean()))
+
+
+def test_m_fqe_steps_then_k_backbone_steps():
+    """M = 2, K = 3: two FQE batches, then three backbone steps; the first reuses the last FQE batch."""
+    batch, _ = chain_dataset()
+    calls = {"sample": 0, "backbone": 0}
+
+    class Counter(Recorder):
+        def update(self, b):
+            calls["backbone"] += 1
+            return {}
+
+    def sample():
+        calls["sample"] += 1
+        return batch
+
+    learner = carl.CARL(Counter(), 7, 2, carl.Config(hidden=16, cost_updates=2, policy_updates=3),
+                        torch.device("cpu"), 0.0, 1.0)
+    learner.update(sample)
+    assert calls == {"sample": 4, "backbone": 3}
 
 
 def test_hard_filter_drops_unsafe_rows():
     batch, _ = chain_dataset()
-    seen = {}
-
-    class Recorder(ZeroPolicy):
-        def update(self, b):
-            seen.update(b)
-            return {}
-
-    learner = carl.CARL(Recorder(), 7, 2, carl.Config(hidden=16, hard_filter=True), torch.device("cpu"), 0.0, 7.0)
+    backbone = Recorder()
+    learner = carl.CARL(backbone, 7, 2, carl.Config(hidden=16, hard_filter=True), torch.device("cpu"), 0.0, 7.0)
     cost_q = torch.linspace(-1, 1, len(batch["rewards"]))
     learner.policy_step(batch, cost_q)
-    assert len(seen["rewards"]) == int((cost_q <= 0).sum())
-    torch.testing.assert_close(seen["obs"], batch["obs"][cost_q <= 0])
+    assert len(backbone.seen["rewards"]) == int((cost_q <= 0).sum())
+    torch.testing.assert_close(backbone.seen["obs"], batch["obs"][cost_q <= 0])
 
 
 # ---------------------------------------------------------------------------------------------- end to end
