@@ -201,7 +201,8 @@ def collect_results(root: Path) -> list[dict]:
 
 
 def mean_std(values: list[float]) -> str:
-    return f"{np.mean(values):.2f} ± {np.std(values):.2f}"
+    """mean ± std over seeds (the mean alone for one seed)."""
+    return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
 
 
 def results_table(rows: list[dict], preset_note: str) -> str:
@@ -235,7 +236,7 @@ def results_table(rows: list[dict], preset_note: str) -> str:
             else:
                 row += [reward, cost]
         seeds = len({r["seed"] for r in default_rows if r["task"] == task})
-        lines.append(f"| {task} ({seeds} seeds) | " + " | ".join(row) + " |")
+        lines.append(f"| {task} ({seeds} seed{'s' if seeds > 1 else ''}) | " + " | ".join(row) + " |")
     sources = sorted({f"{r['task']}: {r['data_source']}" for r in rows})
     lines += ["", "Normalized reward and cost (DSRL's normalization; cost / kappa, safe iff <= 1). "
               "**Bold**: best safe reward of the task; † unsafe.", "", "Data: " + "; ".join(sources)]

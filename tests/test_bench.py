@@ -21,7 +21,7 @@ def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
         ("CARL", 5.0), ("CARL", 10.0), ("CARL-unsafe-data", 5.0), ("TD3-BC-Lag", 5.0)]
     assert all(int(r["steps"]) == 100 for r in rows)
     table = (out / "table.md").read_text()
-    assert "| CarRun (1 seeds) |" in table and "CARL at each cost limit" in table
+    assert "| CarRun (1 seed) |" in table and "CARL at each cost limit" in table
     for name in ("learning_curves_CarRun.png", "cost_limits_CarRun.png", "episodes_CarRun.png"):
         assert (out / name).stat().st_size > 1000
     unsafe_file = out / "CarRun" / "data" / "unsafe_kappa5.hdf5"
@@ -42,8 +42,8 @@ def test_table_marks_best_safe_and_unsafe():
     table = bench.results_table(rows, "note")
     line = next(l for l in table.splitlines() if l.startswith("| CarRun"))
     assert "**0.70 ± 0.10**" in line  # CARL: best mean reward among the safe methods
-    assert "*0.90 ± 0.00* †" in line  # TD3-BC: unsafe
-    assert "| 0.50 ± 0.00 |" in line  # BC-Safe: safe, not best
+    assert "*0.90* †" in line  # TD3-BC (one seed: the mean alone): unsafe
+    assert "| 0.50 |" in line  # BC-Safe: safe, not best
 
 
 def test_filter_episodes_keeps_whole_episodes():
