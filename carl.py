@@ -762,15 +762,15 @@ def fail(message: str) -> None:
     raise SystemExit(2)
 
 
-def load_checkpoint(path: Path, device: str) -> dict:
+def load_checkpoint(path: Path) -> dict:
     try:
-        return torch.load(path, map_location=device, weights_only=False)
+        return torch.load(path, map_location="cpu", weights_only=False)  # load_state_dict moves tensors to the device
     except Exception as err:
         fail(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})")
 
 
 def eval_only(args: argparse.Namespace) -> None:
-    state = load_checkpoint(Path(args.checkpoint), args.device)
+    state = load_checkpoint(Path(args.checkpoint))
     cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes}))
     task = get_task(cfg.task)
     kappa = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
@@ -791,7 +791,7 @@ def main(argv: list[str] | None = None, learner: str = "carl") -> None:
         out = Path(args.resume)
         if not (out / "checkpoint.pt").is_file():
             fail(f"{out}: no checkpoint.pt to resume from")
-        state = load_checkpoint(out / "checkpoint.pt", args.device)
+        state = load_checkpoint(out / "checkpoint.pt")
         cfg = Config(**(state["config"] | {"device": args.device, "steps": args.steps or state["config"]["steps"]}))
     else:
         cfg = dataclasses.replace(config_from_args(args), learner=learner)
