@@ -133,10 +133,12 @@ def find_dataset(task_name: str) -> Path:
         if path.exists():
             return path
     path = cached_dataset_path(task)
-    print(f"no dataset for {task_name} at {dsrl_dataset_path(task)} or {path}; "
-          f"building one with collect.py (see README)", file=sys.stderr)
     import collect  # the dataset builder; imported here because it needs the env and an online learner
 
+    print(f"no dataset for {task_name} at {dsrl_dataset_path(task)} or {path}: building one with collect.py "
+          f"({collect.DEFAULT_ENV_STEPS[task_name]:,} env steps of online PPO-Lagrangian; about 15 minutes for "
+          f"CarRun on 2 cores, more for other tasks, see README). Ctrl-C stops it without writing a file.",
+          file=sys.stderr)
     return collect.build_dataset(task_name, out=path)
 
 
@@ -175,16 +177,30 @@ def check_dataset(data: dict[str, np.ndarray], task: Task, path: Path) -> None:
             raise DataError(f"{path}: {key} contains NaN or inf")
 
 
+def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+    """Call write(tmp) on a temporary file beside `path`, then rename it: a crash or Ctrl-C never leaves a
+    half-written file at `path` (the temporary file is removed)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def save_dataset(path: str | Path, data: dict[str, np.ndarray], attrs: dict | None = None) -> Path:
-    """Write a DSRL-layout file atomically (temporary file, then rename): a crash never leaves a file at `path`."""
+    """Write a DSRL-layout file (float32, gzip) atomically, with `attrs` as hdf5 attributes."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
-        for key in DSRL_KEYS:
-            f.create_dataset(key, data=np.asarray(data[key], dtype=np.float32), compression="gzip")
-        f.attrs.update(attrs or {})
-    os.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        with h5py.File(tmp, "w") as f:
+            for key in DSRL_KEYS:
+                f.create_dataset(key, data=np.asarray(data[key], dtype=np.float32), compression="gzip")
+            f.attrs.update(attrs or {})
+
+    write_atomic(path, write)
     return path
 
 
@@ -553,16 +569,11 @@ def summary_line(task_name: str, cfg: Config, result: dict) -> str:
 # Checkpoints, logging and main
 # ----------------------------------------------------------------------------------------------
 def save_atomic(obj, path: Path) -> None:
-    """Write to a temporary file and rename, so a crash never leaves a half-written checkpoint."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    write_atomic(path, lambda tmp: torch.save(obj, tmp))
 
 
 def write_json(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2) + "\n"))
 
 
 @dataclass
@@ -697,6 +708,8 @@ def train(run: Run, out: Path) -> dict:
 
 
 class OneLineErrorParser(argparse.ArgumentParser):
+    """Bad arguments give one line on stderr (no usage dump) and exit status 2."""
+
     def error(self, message: str) -> None:
         fail(f"{message} (see --help)")
 
@@ -758,7 +771,8 @@ def config_from_args(args: argparse.Namespace) -> Config:
 
 
 def fail(message: str) -> None:
-    print(f"carl.py: error: {message}", file=sys.stderr)
+    """One line on stderr, named after the running script, and exit status 2."""
+    print(f"{Path(sys.argv[0]).name or 'carl.py'}: error: {message}", file=sys.stderr)
     raise SystemExit(2)
 
 

@@ -40,8 +40,8 @@ DEFAULT_ENV_STEPS = {
     "DroneRun": 400_000,
     "AntRun": 2_000_000,
     "BallCircle": 600_000,
-    "CarCircle": 300_000,
-    "DroneCircle": 400_000,
+    "CarCircle": 1_000_000,
+    "DroneCircle": 1_000_000,
     "AntCircle": 2_000_000,
 }
 
@@ -334,34 +334,6 @@ def assemble(episodes: list[Episode]) -> dict[str, np.ndarray]:
 # ----------------------------------------------------------------------------------------------
 # Output: the hdf5 file, its summary and its plot, each written atomically
 # ----------------------------------------------------------------------------------------------
-def atomic_path(path: Path) -> Path:
-    """A temporary name beside `path` (same filesystem, so os.replace is atomic), hidden and unique per process."""
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
-def write_atomic(path: Path, write) -> None:
-    """Call write(tmp) on a temporary file, then rename it to `path`; remove it on any failure or Ctrl-C."""
-    tmp = atomic_path(path)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def write_hdf5(path: Path, data: dict[str, np.ndarray], attrs: dict) -> None:
-    import h5py
-
-    def write(tmp: Path) -> None:
-        with h5py.File(tmp, "w") as f:
-            for key in carl.DSRL_KEYS:
-                f.create_dataset(key, data=data[key], compression="gzip")
-            f.attrs.update(attrs)
-
-    write_atomic(path, write)
-
-
 def cost_fractions(costs: np.ndarray) -> dict[str, float]:
     return {f"cost<={t}": float(np.mean(costs <= t)) if len(costs) else 0.0 for t in (5, 10, 20, 40)}
 
@@ -406,7 +378,7 @@ def plot_episodes(path: Path, task: carl.Task, collected: list[Episode], kept_ma
     ax.set_title(f"{task.env_id}: {len(collected)} episodes collected")
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
-    write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
+    carl.write_atomic(path, lambda tmp: fig.savefig(tmp, format="png", dpi=100))
     plt.close(fig)
 
 
@@ -449,24 +421,17 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
     kept_mask = np.zeros(len(collected), dtype=bool)
     kept_mask[keep] = True
     plot_episodes(out.with_name(out.name + ".png"), task, collected, kept_mask)
-    write_atomic(out.with_name(out.name + ".summary.json"),
+    carl.write_atomic(out.with_name(out.name + ".summary.json"),
                  lambda tmp: tmp.write_text(json.dumps(summary, indent=2) + "\n"))
     attrs = {"task": task_name, "env_id": task.env_id, "seed": seed, "env_steps": cfg.steps_total(),
              "episodes": len(kept), "version": carl.__version__, "builder": "collect.py (SB3 PPO-Lagrangian)"}
-    write_hdf5(out, assemble(kept), attrs)  # last: a file at `out` means the whole build finished
+    carl.save_dataset(out, assemble(kept), attrs)  # last: a file at `out` means the whole build finished
     print(summary_text(summary), file=sys.stderr)
     return out
 
 
-class OneLineErrorParser(argparse.ArgumentParser):
-    """Bad arguments give one line on stderr (no usage dump) and exit status 2."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = OneLineErrorParser(
+    p = carl.OneLineErrorParser(
         prog="collect.py",
         description="Build a DSRL-format offline dataset for a Bullet-Safety-Gym task: train PPO-Lagrangian agents "
                     "on the real env under a swept cost limit, log every episode they play, drop episodes above "

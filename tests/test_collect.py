@@ -35,7 +35,7 @@ def test_written_file_loads_through_carl_without_warnings(tmp_path):
     rng = np.random.default_rng(0)
     episodes = [fake_episode(n, rng, cost=c, terminal=t) for n, c, t in ((5, 0, False), (3, 2, True), (7, 7, False))]
     path = tmp_path / "data.hdf5"
-    collect.write_hdf5(path, collect.assemble(episodes), {"task": "CarRun", "version": carl.__version__})
+    carl.save_dataset(path, collect.assemble(episodes), {"task": "CarRun", "version": carl.__version__})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         data = carl.load_dataset(path, CAR)
@@ -56,7 +56,7 @@ def test_interrupted_write_leaves_no_file(tmp_path):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        collect.write_atomic(path, half_write)
+        carl.write_atomic(path, half_write)
     assert list(tmp_path.iterdir()) == []
 
 
