@@ -707,6 +707,16 @@ def train(run: Run, out: Path) -> dict:
     return final
 
 
+class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default, except where there is none (None) or the help already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if action.default in (None, False, argparse.SUPPRESS) or "default" in text:
+            return text
+        return f"{text} (default: %(default)s)".strip()
+
+
 class OneLineErrorParser(argparse.ArgumentParser):
     """Bad arguments give one line on stderr (no usage dump) and exit status 2."""
 
@@ -717,15 +727,15 @@ class OneLineErrorParser(argparse.ArgumentParser):
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     defaults = Config()
     p = OneLineErrorParser(description="CARL (Constraint-aware Reward Relabeling) on TD3-BC for offline safe RL.",
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=DefaultsFormatter)
     p.add_argument("--task", default=defaults.task, help=f"one of: {', '.join(TASKS)}")
-    p.add_argument("--dataset", help="DSRL-layout hdf5 file (default: $DSRL_DATASET_DIR's DSRL file, "
+    p.add_argument("--dataset", metavar="FILE", help="DSRL-layout hdf5 file (default: $DSRL_DATASET_DIR's DSRL file, "
                                      "then $CARL_DATA_DIR's built one, else build it with collect.py)")
-    p.add_argument("--out", help="run directory (default: runs/<task>/<learner>_seed<seed>)")
-    p.add_argument("--seed", type=int, default=defaults.seed)
-    p.add_argument("--device", default=defaults.device, help="cpu or cuda")
+    p.add_argument("--out", metavar="DIR", help="run directory (default: runs/<task>/<learner>_seed<seed>)")
+    p.add_argument("--seed", type=int, default=defaults.seed, help="seeds networks, sampling and evaluation")
+    p.add_argument("--device", default=defaults.device, help="cpu or cuda (default: cuda when torch sees one)")
     p.add_argument("--steps", type=int, help="backbone updates (default: 200k; 300k for AntRun and DroneRun)")
-    p.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="transitions per update")
     p.add_argument("--cost-limit", type=float, help="kappa (default: the task's, 5 on Bullet tasks)")
     p.add_argument("--penalty", choices=["rmax", "vmax"], default=defaults.penalty,
                    help="relabeled reward: -R_max (largest reward in the data) or -R_max/(1-gamma)")
@@ -735,14 +745,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--policy-updates", type=int, default=defaults.policy_updates, help="K: backbone steps per iteration")
     p.add_argument("--hard-filter", action="store_true", help="drop predicted-unsafe transitions instead (Table 6)")
     p.add_argument("--no-cost", action="store_true", help="baseline: plain TD3-BC that ignores cost")
-    for name in ("gamma", "lr", "tau", "alpha", "policy_noise", "noise_clip"):
-        p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
-    p.add_argument("--hidden", type=int, default=defaults.hidden)
-    p.add_argument("--policy-delay", type=int, default=defaults.policy_delay)
-    p.add_argument("--eval-every", type=int, default=defaults.eval_every)
-    p.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes)
-    p.add_argument("--log-every", type=int, default=defaults.log_every)
-    p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every)
+    for name, text in (("gamma", "discount"), ("lr", "Adam learning rate, all networks"),
+                       ("tau", "target network update rate"), ("alpha", "TD3-BC's Q-term weight"),
+                       ("policy_noise", "TD3 target policy noise"), ("noise_clip", "TD3 target noise clip")):
+        p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name), help=text)
+    p.add_argument("--hidden", type=int, default=defaults.hidden, help="width of the 2 hidden layers, all networks")
+    p.add_argument("--policy-delay", type=int, default=defaults.policy_delay, help="critic steps per actor step")
+    p.add_argument("--eval-every", type=int, default=defaults.eval_every, help="updates between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes, help="episodes per evaluation")
+    p.add_argument("--log-every", type=int, default=defaults.log_every, help="updates between progress.csv rows")
+    p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="updates between checkpoints")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint (--steps may extend it)")
     p.add_argument("--eval-only", action="store_true", help="evaluate --checkpoint and exit")
