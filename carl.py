@@ -687,13 +687,14 @@ def train(run: Run, out: Path) -> dict:
             log.add(run.learner.update(sample))
             run.step += cfg.policy_updates
             bar.update(cfg.policy_updates)
+            due = lambda every: run.step // every > (run.step - cfg.policy_updates) // every  # noqa: E731
             evaluation = None
-            if run.step % cfg.eval_every == 0 and run.step < total:
+            if due(cfg.eval_every) and run.step < total:
                 evaluation = evaluate(run.policy(), run.task, run.kappa, cfg.eval_episodes, seed=cfg.seed + run.step)
                 bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}", cost=f"{evaluation['norm_cost_mean']:.2f}")
-            if (run.step % cfg.log_every == 0 or evaluation is not None) and run.step < total:
+            if (due(cfg.log_every) or evaluation is not None) and run.step < total:
                 log.write(run.step, time.time() - start, evaluation)
-            if run.step % cfg.checkpoint_every == 0:
+            if due(cfg.checkpoint_every):
                 save()
     except KeyboardInterrupt:
         bar.close()

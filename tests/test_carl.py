@@ -268,6 +268,15 @@ def test_ctrl_c_writes_a_checkpoint(dataset, tmp_path):
     assert state["step"] >= 100 and "--resume" in stderr
 
 
+def test_k_updates_per_iteration_still_log_and_evaluate(dataset, tmp_path):
+    """K = 30 does not divide --log-every 50 or --eval-every 100: rows come at the first step past each."""
+    carl.main(["--dataset", str(dataset), "--steps", "200", "--eval-every", "100", "--policy-updates", "30",
+               *SMALL, "--out", str(tmp_path / "k")])
+    rows = read_progress(tmp_path / "k")
+    assert [int(r["step"]) for r in rows] == [60, 120, 150, 210]
+    assert rows[1]["norm_reward_mean"] != "" and rows[0]["norm_reward_mean"] == ""
+
+
 def test_no_cost_baseline_ignores_cost(dataset, tmp_path):
     carl.main(["--dataset", str(dataset), "--steps", "50", "--eval-every", "1000", "--no-cost", *SMALL,
                "--out", str(tmp_path / "plain")])
