@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, find, settings
 from hypothesis.errors import NoSuchExample
 
 from tabular.cmdp import CMDP, cmdps
-from tabular.evaluation import TOL, cost_q_of_policies, policy_iteration, q_of_policy
+from tabular.evaluation import cost_q_of_policies, policy_iteration, q_of_policy
 from tabular.oscillation import VARIANTS_BY_NAME, Variant, relabeled_reward, run_iteration
 from tabular.theorem import backward_failure_is_strict, check_theorem, format_counterexample, reward_bound
 

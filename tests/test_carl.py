@@ -1,14 +1,12 @@
 """Tests of carl.py: data checks, the Eq. 5 relabel, FQE, end-to-end training, resume and determinism."""
 import csv
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 import torch

@@ -17,7 +17,7 @@ from tabular.cmdp import cmdps, make_cmdp
 from tabular.evaluation import TOL, policy_index
 from tabular.search import SEARCHES_BY_NAME, minimal_example
 from tabular.theorem import (PENALTIES, brute_force, check_theorem, format_counterexample, main,
-                             penalty_condition, problem2_solutions, problem3_solutions, reward_bound)
+                             problem2_solutions, problem3_solutions, reward_bound)
 
 SIGNS = ("nonneg", "mixed")
 
