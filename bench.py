@@ -235,8 +235,9 @@ def results_table(rows: list[dict], preset_note: str) -> str:
                 row += [f"*{reward}* †", f"*{cost}* †"]
             else:
                 row += [reward, cost]
-        seeds = len({r["seed"] for r in default_rows if r["task"] == task})
-        lines.append(f"| {task} ({seeds} seed{'s' if seeds > 1 else ''}) | " + " | ".join(row) + " |")
+        counts = sorted({sum(r["task"] == task and r["method"] == m for r in default_rows) for m in cells})
+        seeds = f"{counts[0]}" if len(counts) == 1 else f"{counts[0]}–{counts[-1]}"
+        lines.append(f"| {task} ({seeds} seed{'s' if counts[-1] > 1 else ''}) | " + " | ".join(row) + " |")
     sources = sorted({f"{r['task']}: {r['data_source']}" for r in rows})
     lines += ["", "Normalized reward and cost (DSRL's normalization; cost / kappa, safe iff <= 1). "
               "**Bold**: best safe reward of the task; † unsafe.", "", "Data: " + "; ".join(sources)]
@@ -533,8 +534,8 @@ def main(argv=None) -> None:
     root = args.out or Path("bench_runs") / args.preset
     seeds = args.seeds or preset["seeds"]
     steps = args.steps or preset["steps"]
-    note = (f"Preset `{args.preset}`: {steps or 'the paper’s 200k/300k'} updates, "
-            f"{' '.join(preset['args'])}, seeds {seeds}.")
+    note = (f"Preset `{args.preset}`: {steps or 'the paper’s 200k/300k'} updates per run, "
+            f"`{' '.join(preset['args'])}`; a cell with one seed shows the mean alone.")
     if not args.report:
         root.mkdir(parents=True, exist_ok=True)
         datasets = {}
