@@ -371,6 +371,11 @@ def relabel_rewards(rewards: torch.Tensor, cost_q: torch.Tensor, threshold: floa
     return torch.where(cost_q <= threshold, rewards, torch.full_like(rewards, -penalty))
 
 
+def episode_cost_limit(cfg: Config, task: Task) -> float:
+    """kappa: --cost-limit, else the task's default (5 on the Bullet tasks)."""
+    return task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
+
+
 def cost_threshold(cfg: Config, kappa: float, horizon: int) -> float:
     """kappa itself (the paper's Eq. 2 and 5), or the per-step discounted budget used by OSRL-style critics."""
     if cfg.threshold == "kappa":
@@ -622,7 +627,7 @@ LEARNERS: dict[str, Callable] = {"carl": make_carl}
 
 def build_run(cfg: Config, data: dict[str, np.ndarray]) -> Run:
     task = get_task(cfg.task)
-    kappa = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
+    kappa = episode_cost_limit(cfg, task)
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
@@ -800,7 +805,7 @@ def eval_only(args: argparse.Namespace) -> None:
     state = load_checkpoint(Path(args.checkpoint))
     cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes}))
     task = get_task(cfg.task)
-    kappa = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
+    kappa = episode_cost_limit(cfg, task)
     actor = Actor(task.obs_dim, task.act_dim, cfg.hidden).to(args.device)
     actor.load_state_dict(state["actor"])
     policy = make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(args.device))
