@@ -1,9 +1,11 @@
 """Reproduce the paper's comparisons on the Bullet tasks, and measure the update's throughput.
 
     python bench.py --preset cpu --tasks CarRun            # all methods on CarRun, sized for a 2-core CPU
-    python bench.py --preset paper                         # the paper's protocol on all eight Bullet tasks
+    python bench.py --preset paper --tasks BallRun CarRun DroneRun AntRun BallCircle CarCircle DroneCircle AntCircle
     python bench.py --report --out bench_runs/cpu          # rebuild tables and plots from finished runs
     python bench.py --throughput                           # updates/s of carl.py's update vs a plain one
+
+(--preset paper is the paper's protocol; listing the eight tasks above runs all of them.)
 
 A sweep runs every (task, method, seed, cost limit) in its own directory under --out, in parallel processes
 (one torch thread each); finished runs are skipped and interrupted ones resumed, so rerunning a sweep
