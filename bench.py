@@ -435,16 +435,19 @@ def measure_rate(fn, seconds: float, warmup: int = 5) -> float:
     return count / (time.perf_counter() - start)
 
 
-def throughput(seconds: float, batches: list[int], threads: list[int], devices: list[str]) -> str:
-    import torch
-
-    task = carl.TASKS["CarRun"]
-    rng = np.random.default_rng(0)
-    n = 10_000
+def synthetic_car_run_data(n: int = 10_000) -> dict[str, np.ndarray]:
+    """Random transitions with CarRun's shapes: the throughput measurements need shapes, not a real dataset."""
+    task, rng = carl.TASKS["CarRun"], np.random.default_rng(0)
     data = {"observations": rng.normal(size=(n, task.obs_dim)), "next_observations": rng.normal(size=(n, task.obs_dim)),
             "actions": rng.uniform(-1, 1, (n, task.act_dim)), "rewards": rng.uniform(0, 3, n),
             "costs": (rng.uniform(size=n) < 0.2).astype(float), "terminals": np.zeros(n), "timeouts": np.zeros(n)}
-    data = {k: v.astype(np.float32) for k, v in data.items()}
+    return {k: v.astype(np.float32) for k, v in data.items()}
+
+
+def throughput(seconds: float, batches: list[int], threads: list[int], devices: list[str]) -> str:
+    import torch
+
+    task, data = carl.TASKS["CarRun"], synthetic_car_run_data()
     lines = ["| device | threads | batch | carl.py upd/s | reference upd/s | ratio | carl.py GFLOP/s | "
              "matmul peak GFLOP/s | % of peak |", "|---|---|---|---|---|---|---|---|---|"]
     for device in devices:
@@ -475,6 +478,26 @@ def throughput(seconds: float, batches: list[int], threads: list[int], devices: 
                              f"{100 * gflops / peak:.0f}% |")
                 print(lines[-1], flush=True)
     return "\n".join(lines)
+
+
+def profile_update(batch: int = 512, updates: int = 50) -> str:
+    """Where carl.py's update spends its time: torch.profiler's table over `updates` updates, and the matmul share."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    run = carl.build_run(carl.Config(device="cpu", batch_size=batch, seed=0), synthetic_car_run_data())
+    sample = lambda: run.buffer.sample(batch)  # noqa: E731
+    for _ in range(10):
+        run.learner.update(sample)
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(updates):
+            run.learner.update(sample)
+    events = prof.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    matmul = sum(e.self_cpu_time_total for e in events if e.key in ("aten::baddbmm", "aten::bmm", "aten::addmm", "aten::mm"))
+    return (events.table(sort_by="self_cpu_time_total", row_limit=12) +
+            f"\nmatmul share of the update's time: {100 * matmul / total:.0f}% "
+            f"({total / updates / 1000:.1f} ms per update under the profiler, {torch.get_num_threads()} threads)")
 
 
 def matmul_peak(batch: int, hidden: int, device: str) -> float:
@@ -509,6 +532,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
     p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md and plots")
     p.add_argument("--throughput", action="store_true", help="measure updates/s and exit")
+    p.add_argument("--profile", action="store_true", help="profile 50 CARL updates at batch 512 and exit")
     p.add_argument("--seconds", type=float, default=5.0, help="--throughput: time per measurement")
     p.add_argument("--batches", nargs="+", type=int, default=[512, 256], help="--throughput: batch sizes")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="--throughput: CPU thread counts")
@@ -526,6 +550,9 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def main(argv=None) -> None:
     args = parse_args(argv)
+    if args.profile:
+        print(profile_update())
+        return
     if args.throughput:
         import torch
 

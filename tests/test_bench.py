@@ -72,3 +72,9 @@ def test_throughput_table_has_a_row_per_setting():
 def test_gflop_count_matches_the_fact_sheet_scale():
     # CarRun at batch 512: about 1.2 GFLOP of matmul work per update with a single cost critic
     assert bench.update_gflop(512, 7, 2, 256) == pytest.approx(1.15, abs=0.05)
+
+
+def test_profile_reports_the_matmul_share():
+    text = bench.profile_update(batch=32, updates=3)
+    share = float(text.split("matmul share of the update's time: ")[1].split("%")[0])
+    assert 0 < share <= 100 and "aten::" in text
