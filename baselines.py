@@ -89,6 +89,7 @@ class CostPenalizedTD3BC(carl.TD3BC):
         return super().state_dict() | {"lagrange": self.lagrange}
 
     def load_state_dict(self, state: dict) -> None:
+        state = dict(state)  # leave the caller's checkpoint intact
         self.lagrange = state.pop("lagrange")
         super().load_state_dict(state)
 
