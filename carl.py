@@ -250,7 +250,7 @@ class Actor(nn.Module):
 
 
 class VectorizedCritic(nn.Module):
-    """`members` Q-networks Q(s, a) stacked into one network: each layer is one batched matmul (baddbmm).
+    """`members` Q-networks Q(s, a) stacked into one network: each hidden layer is one batched matmul (baddbmm).
 
     forward returns shape (members, batch). `first_only` evaluates member 0 alone (TD3-BC's actor uses Q1);
     `frozen` detaches the weights so an actor loss back-propagates into the actions only, not into weight
@@ -270,16 +270,21 @@ class VectorizedCritic(nn.Module):
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, first_only: bool = False,
                 frozen: bool = False) -> torch.Tensor:
         x = torch.cat([obs, actions], -1)
-        last = len(self.weights) - 1
-        for i, (weight, bias) in enumerate(zip(self.weights, self.biases)):
-            if first_only:
-                weight, bias = weight[:1], bias[:1]
-            if frozen:
-                weight, bias = weight.detach(), bias.detach()
-            x = torch.baddbmm(bias, x.expand(weight.shape[0], *x.shape[-2:]), weight)
-            if i < last:
-                x = F.relu(x)
-        return x.squeeze(-1)
+        *hidden_layers, (last_weight, last_bias) = [self.member_params(weight, bias, first_only, frozen)
+                                                    for weight, bias in zip(self.weights, self.biases)]
+        for weight, bias in hidden_layers:
+            x = F.relu(torch.baddbmm(bias, x.expand(weight.shape[0], *x.shape[-2:]), weight))
+        # the 256 -> 1 output layer as multiply-and-sum: a batched matmul with one output column is slow on CPU
+        return (x * last_weight.transpose(1, 2)).sum(-1) + last_bias.squeeze(-1)
+
+    @staticmethod
+    def member_params(weight: torch.Tensor, bias: torch.Tensor, first_only: bool,
+                      frozen: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        if first_only:
+            weight, bias = weight[:1], bias[:1]
+        if frozen:
+            weight, bias = weight.detach(), bias.detach()
+        return weight, bias
 
 
 def make_adam(module: nn.Module, lr: float) -> torch.optim.Adam:

@@ -106,6 +106,26 @@ def test_thresholds_and_penalties():
     assert carl.reward_penalty(carl.Config(penalty="vmax"), rewards) == pytest.approx(300.0)
 
 
+# ---------------------------------------------------------------------------------------------- networks
+def test_vectorized_critic_members_are_independent_mlps():
+    """Member i of the stacked critic computes the plain MLP made of its slices, and first_only/frozen keep it."""
+    torch.manual_seed(0)
+    critic = carl.VectorizedCritic(obs_dim=7, act_dim=2, hidden=16, members=3)
+    obs, actions = torch.randn(5, 7), torch.randn(5, 2)
+    out = critic(obs, actions)
+    assert out.shape == (3, 5)
+    for i in range(3):
+        x = torch.cat([obs, actions], -1)
+        for layer, (weight, bias) in enumerate(zip(critic.weights, critic.biases)):
+            x = x @ weight[i] + bias[i, 0]
+            x = torch.relu(x) if layer < 2 else x
+        torch.testing.assert_close(out[i], x[:, 0])
+    torch.testing.assert_close(critic(obs, actions, first_only=True)[0], out[0])
+    actions.requires_grad_(True)
+    critic(obs, actions, first_only=True, frozen=True)[0].sum().backward()
+    assert actions.grad is not None and all(p.grad is None for p in critic.parameters())
+
+
 # ---------------------------------------------------------------------------------------------- FQE
 class ZeroPolicy:
     actor = None
