@@ -108,7 +108,7 @@ def describe_data(path: Path) -> str:
     except OSError:
         return str(path)
     if "filter" in attrs:
-        return f"episodes with {attrs['filter']} of {describe_data(Path(attrs['source']))}"
+        return f"the episodes with {attrs['filter']} of the file {describe_data(Path(attrs['source']))}"
     if "env_steps" in attrs or "collector" in attrs:
         return f"built here by collect.py (seed {attrs.get('seed', '?')}, {attrs.get('env_steps', '?')} env steps)"
     return f"{path.name}" + (" (DSRL's file)" if path.name.count("-") >= 3 else "")

@@ -78,3 +78,14 @@ def test_profile_reports_the_matmul_share():
     text = bench.profile_update(batch=32, updates=3)
     share = float(text.split("matmul share of the update's time: ")[1].split("%")[0])
     assert 0 < share <= 100 and "aten::" in text
+
+
+def test_tables_name_their_data_source(tmp_path):
+    data = carl.load_dataset(write_dataset(tmp_path / "raw.hdf5"), carl.TASKS["CarRun"])
+    built = carl.save_dataset(tmp_path / "built.hdf5", data, {"seed": 3, "env_steps": 4000})
+    unsafe = carl.save_dataset(tmp_path / "unsafe.hdf5", data, {"source": str(built), "filter": "episode cost > 5"})
+    dsrl = write_dataset(tmp_path / "SafetyCarRun-v0-40-651.hdf5")
+    assert bench.describe_data(built) == "built here by collect.py (seed 3, 4000 env steps)"
+    assert bench.describe_data(unsafe) == ("the episodes with episode cost > 5 of the file built here by collect.py "
+                                           "(seed 3, 4000 env steps)")
+    assert bench.describe_data(dsrl) == "SafetyCarRun-v0-40-651.hdf5 (DSRL's file)"
