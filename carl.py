@@ -692,12 +692,15 @@ def train(run: Run, out: Path) -> dict:
 
     bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True,
                mininterval=0.5 if sys.stderr.isatty() else 30)
+    def due(every: int) -> bool:
+        """Whether the last iteration's K updates crossed a multiple of `every` (K need not divide it)."""
+        return run.step // every > (run.step - cfg.policy_updates) // every
+
     try:
         while run.step < total:
             log.add(run.learner.update(sample))
             run.step += cfg.policy_updates
             bar.update(cfg.policy_updates)
-            due = lambda every: run.step // every > (run.step - cfg.policy_updates) // every  # noqa: E731
             evaluation = None
             if due(cfg.eval_every) and run.step < total:
                 evaluation = evaluate(run.policy(), run.task, run.kappa, cfg.eval_episodes, seed=cfg.seed + run.step)

@@ -17,7 +17,6 @@ DSRL's files cannot be downloaded here, so this module makes its own the way DSR
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import queue
 import signal
@@ -420,8 +419,7 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
     kept_mask = np.zeros(len(collected), dtype=bool)
     kept_mask[keep] = True
     plot_episodes(out.with_name(out.name + ".png"), task, collected, kept_mask)
-    carl.write_atomic(out.with_name(out.name + ".summary.json"),
-                 lambda tmp: tmp.write_text(json.dumps(summary, indent=2) + "\n"))
+    carl.write_json(summary, out.with_name(out.name + ".summary.json"))
     attrs = {"task": task_name, "env_id": task.env_id, "seed": seed, "env_steps": cfg.steps_total(),
              "episodes": len(kept), "version": carl.__version__, "builder": "collect.py (SB3 PPO-Lagrangian)"}
     carl.save_dataset(out, assemble(kept), attrs)  # last: a file at `out` means the whole build finished
