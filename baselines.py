@@ -3,26 +3,35 @@
     python baselines.py --method bc-safe --task CarRun      # behaviour cloning on episodes with cost <= kappa
     python baselines.py --method lagrangian --task CarRun   # TD3-BC with a Lagrange multiplier on Q_c
 
-Every other option is carl.py's (see `python carl.py --help`). Plain TD3-BC that ignores cost is
-`python carl.py --no-cost`. Resume a baseline run with `python baselines.py --resume DIR`.
+Every other option is carl.py's. Plain TD3-BC that ignores cost is `python carl.py --no-cost`.
+Resume a baseline run with `python baselines.py --resume DIR`.
 """
 from __future__ import annotations
-
-import sys
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 import carl
+from collect import update_lagrange
 
 LAGRANGE_LR = 0.01  # step size of the multiplier's projected gradient ascent
 LAGRANGE_MAX = 100.0
 
 
+def episode_bounds(data: dict[str, np.ndarray]) -> list[tuple[int, int]]:
+    """[start, end) index pairs of the episodes; an episode ends at a terminal, a timeout or the file's end."""
+    ends = np.flatnonzero((data["terminals"] > 0) | (data["timeouts"] > 0)) + 1
+    n = len(data["rewards"])
+    if len(ends) == 0 or ends[-1] != n:
+        ends = np.append(ends, n)
+    starts = np.concatenate([[0], ends[:-1]])
+    return list(zip(starts.tolist(), ends.tolist()))
+
+
 def filter_episodes(data: dict[str, np.ndarray], keep) -> dict[str, np.ndarray]:
     """The transitions of the episodes whose (episode return, episode cost) satisfy keep(return, cost)."""
-    rows = [np.arange(start, end) for start, end in carl.episode_bounds(data)
+    rows = [np.arange(start, end) for start, end in episode_bounds(data)
             if keep(float(data["rewards"][start:end].sum()), float(data["costs"][start:end].sum()))]
     index = np.concatenate(rows) if rows else np.zeros(0, dtype=int)
     return {key: value[index] for key, value in data.items()}
@@ -54,10 +63,10 @@ class BehaviourCloning:
         self.optim.load_state_dict(state["optim"])
 
 
-def make_bc_safe(cfg, task, kappa, data, device, generator):
-    safe = filter_episodes(data, lambda episode_return, episode_cost: episode_cost <= kappa)
+def make_bc_safe(cfg, task, data, device, generator):
+    safe = filter_episodes(data, lambda episode_return, episode_cost: episode_cost <= cfg.cost_limit)
     if len(safe["rewards"]) == 0:
-        raise ValueError(f"BC-Safe: no episode in the data has cost <= {kappa}")
+        raise ValueError(f"BC-Safe: no episode in the data has cost <= {cfg.cost_limit}")
     return BehaviourCloning(task.obs_dim, task.act_dim, cfg, device), safe
 
 
@@ -65,25 +74,18 @@ def make_bc_safe(cfg, task, kappa, data, device, generator):
 class CostPenalizedTD3BC(carl.TD3BC):
     """TD3-BC whose actor maximizes Q_r - lambda Q_c; lambda rises while Q_c(s, pi(s)) exceeds the threshold."""
 
-    def __init__(self, *args, threshold: float, **kwargs):
+    def __init__(self, *args, cost_critic: carl.CostCritic, threshold: float, **kwargs):
         super().__init__(*args, **kwargs)
-        self.threshold = threshold
-        self.lagrange = torch.zeros((), device=self.last_actor_loss.device)
-        self.cost_critic: carl.VectorizedCritic | None = None  # set by LagrangianTD3BC
+        self.cost_critic, self.threshold = cost_critic, threshold
+        self.lagrange = 0.0
 
-    def actor_step(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        actions = self.actor(batch["obs"])
-        q_reward = self.critic(batch["obs"], actions, first_only=True, frozen=True)[0]
-        q_cost = self.cost_critic(batch["obs"], actions, frozen=True)[0]
-        objective = q_reward - self.lagrange * q_cost
-        scale = self.cfg.alpha / objective.abs().mean().detach()
-        loss = -scale * objective.mean() + F.mse_loss(actions, batch["actions"])
-        self.actor_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        self.actor_optim.step()
-        violation = q_cost.detach().mean() - self.threshold
-        self.lagrange = (self.lagrange + LAGRANGE_LR * violation).clamp(0.0, LAGRANGE_MAX)
-        return loss.detach()
+    def actor_objective(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Q_r - lambda Q_c at the actor's actions; then lambda takes its projected gradient-ascent step."""
+        q_cost = self.cost_critic.net(obs, actions, frozen=True)[0]
+        objective = super().actor_objective(obs, actions) - self.lagrange * q_cost
+        self.lagrange = update_lagrange(self.lagrange, float(q_cost.detach().mean()), self.threshold,
+                                        LAGRANGE_LR, LAGRANGE_MAX)
+        return objective
 
     def state_dict(self) -> dict:
         return super().state_dict() | {"lagrange": self.lagrange}
@@ -94,43 +96,42 @@ class CostPenalizedTD3BC(carl.TD3BC):
         super().load_state_dict(state)
 
 
-class LagrangianTD3BC(carl.CARL):
-    """CARL's FQE cost critic, used as a Lagrangian penalty in the actor loss instead of relabeling rewards."""
+class Lagrangian:
+    """Per minibatch: CARL's FQE step on Q_c, then a step of the cost-penalized TD3-BC (rewards unchanged)."""
 
     extra_metrics = ("lagrange",)
 
-    def __init__(self, backbone: CostPenalizedTD3BC, *args, **kwargs):
-        super().__init__(backbone, *args, **kwargs)
-        backbone.cost_critic = self.cost_critic
-        self.description = f"Lagrangian TD3-BC, threshold {self.threshold:.3f}"
+    def __init__(self, backbone: CostPenalizedTD3BC, cost_critic: carl.CostCritic):
+        self.backbone, self.cost_critic, self.actor = backbone, cost_critic, backbone.actor
+        self.description = f"Lagrangian TD3-BC, threshold {backbone.threshold:.3f}"
 
-    def policy_step(self, batch, cost_q):
-        return self.backbone.update(batch) | {"lagrange": self.backbone.lagrange,
-                                               "relabeled": (cost_q > self.threshold).float().mean()}
+    def update(self, sample) -> dict[str, torch.Tensor]:
+        batch = sample()
+        metrics = self.cost_critic.fqe_step(batch, self.backbone.act) | self.backbone.update(batch)
+        cost_q = self.cost_critic(batch["obs"], batch["actions"])
+        return metrics | {"lagrange": torch.tensor(self.backbone.lagrange), "cost_q": cost_q.mean(),
+                          "relabeled": (cost_q > self.backbone.threshold).float().mean()}
+
+    def state_dict(self) -> dict:
+        return {"backbone": self.backbone.state_dict()} | self.cost_critic.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.backbone.load_state_dict(state["backbone"])
+        self.cost_critic.load_state_dict(state)
 
 
-def make_lagrangian(cfg, task, kappa, data, device, generator):
-    threshold = carl.cost_threshold(cfg, kappa, task.max_steps)
-    backbone = CostPenalizedTD3BC(task.obs_dim, task.act_dim, cfg, device, generator, threshold=threshold)
-    return LagrangianTD3BC(backbone, task.obs_dim, task.act_dim, cfg, device, threshold, penalty=0.0), data
+def make_lagrangian(cfg, task, data, device, generator):
+    cost_critic = carl.CostCritic(task.obs_dim, task.act_dim, cfg, device, carl.cost_bound(cfg, data["costs"]))
+    backbone = CostPenalizedTD3BC(task.obs_dim, task.act_dim, cfg, device, generator, cost_critic=cost_critic,
+                                  threshold=carl.cost_threshold(cfg, task.max_steps))
+    return Lagrangian(backbone, cost_critic), data
 
 
-carl.LEARNERS |= {"bc-safe": make_bc_safe, "lagrangian": make_lagrangian}
-METHODS = ("bc-safe", "lagrangian")
+BASELINES = {"bc-safe": make_bc_safe, "lagrangian": make_lagrangian}
 
 
 def main(argv: list[str] | None = None) -> None:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    method = "bc-safe"
-    if "--method" in argv:
-        at = argv.index("--method")
-        if at + 1 >= len(argv) or argv[at + 1] not in METHODS:
-            carl.fail(f"--method must be one of: {', '.join(METHODS)} (see --help)")
-        method = argv[at + 1]
-        del argv[at:at + 2]
-    elif "--resume" not in argv and any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
-    carl.main(argv, learner=method)
+    carl.main(argv, learners=BASELINES, description=__doc__)
 
 
 if __name__ == "__main__":

@@ -30,7 +30,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+import baselines
 import carl
+import collect
 
 ROOT = Path(__file__).resolve().parent
 
@@ -42,6 +44,10 @@ PRESETS = {
     # about 3 hours for CarRun with every method on this 2-core machine (see README for the measured time)
     "cpu": {"args": ["--batch-size", "256", "--eval-episodes", "10", "--eval-every", "2500", "--log-every", "500",
                      "--checkpoint-every", "2500"], "steps": 15_000, "seeds": [10, 20, 30], "mk": 2500},
+    # the paper's budget (200k/300k updates at batch 512, 20 episodes) with the FQE check logged every 1k updates;
+    # two seeds, sized for a few runs on this machine (issue: the cost critic's drift shows only past ~50k updates)
+    "long": {"args": ["--batch-size", "512", "--eval-episodes", "20", "--eval-every", "10000", "--log-every", "1000",
+                      "--checkpoint-every", "10000"], "steps": None, "seeds": [10, 20], "mk": 10_000},
     # a few seconds per run; for the tests
     "smoke": {"args": ["--batch-size", "64", "--hidden", "32", "--eval-episodes", "1", "--eval-every", "100",
                        "--log-every", "50", "--checkpoint-every", "100"], "steps": 200, "seeds": [10], "mk": 100},
@@ -57,6 +63,13 @@ METHODS = {
     "BC-Safe": ("baselines.py", ["--method", "bc-safe"], "all"),
     "TD3-BC-Lag": ("baselines.py", ["--method", "lagrangian"], "all"),
     "CARL-unsafe-data": ("carl.py", [], "unsafe"),  # Table 5: trained on episodes with cost > kappa only
+}
+DEFAULT_METHODS = list(METHODS)
+# the FQE variants the cost critic's fix was chosen from (README, "The cost critic at the paper's budget")
+METHODS |= {
+    "CARL-plain-FQE": ("carl.py", ["--no-fqe-bound", "--no-cost-layer-norm"], "all"),  # FQE as first written
+    "CARL-bound-only": ("carl.py", ["--no-cost-layer-norm"], "all"),
+    "CARL-LN-only": ("carl.py", ["--no-fqe-bound"], "all"),
 }
 EXTRA_COST_LIMITS = [10.0, 20.0, 40.0]  # CARL is also run at these (Table 4, Fig. 2); every method at the task's
 
@@ -90,13 +103,11 @@ def dataset_for(spec: RunSpec, datasets: dict[str, Path], root: Path) -> Path:
         return path
     unsafe = root / spec.task / "data" / f"unsafe_kappa{spec.cost_limit:g}.hdf5"
     if not unsafe.exists():
-        import baselines
-
         data = carl.load_dataset(path, carl.TASKS[spec.task])
         kept = baselines.filter_episodes(data, lambda episode_return, episode_cost: episode_cost > spec.cost_limit)
         if len(kept["rewards"]) == 0:
             raise carl.DataError(f"{path}: no episode has cost > {spec.cost_limit}")
-        carl.save_dataset(unsafe, kept, {"source": str(path), "filter": f"episode cost > {spec.cost_limit:g}"})
+        collect.save_dataset(unsafe, kept, {"source": str(path), "filter": f"episode cost > {spec.cost_limit:g}"})
     return unsafe
 
 
@@ -118,7 +129,7 @@ def describe_data(path: Path) -> str:
 def command_for(spec: RunSpec, preset: dict, data: Path, out: Path, steps: int | None) -> list[str]:
     script, extra, _ = METHODS[spec.method]
     if (out / "checkpoint.pt").exists():
-        args = ["--resume", str(out)]
+        args = ["--resume", str(out)] + (["--steps", str(steps)] if steps else [])
     else:
         args = ["--task", spec.task, "--seed", str(spec.seed), "--cost-limit", str(spec.cost_limit),
                 "--dataset", str(data), "--out", str(out), "--threads", "1", *preset["args"],
@@ -126,6 +137,12 @@ def command_for(spec: RunSpec, preset: dict, data: Path, out: Path, steps: int |
         if steps:
             args += ["--steps", str(steps)]
     return [sys.executable, str(ROOT / script), *args]
+
+
+def finished(run_dir: Path, steps: int) -> bool:
+    """The run has an eval.json of at least `steps` updates (a shorter finished run is extended by resuming)."""
+    path = run_dir / "eval.json"
+    return path.exists() and json.loads(path.read_text())["steps"] >= steps
 
 
 class Sweep:
@@ -307,7 +324,43 @@ def plot_all(root: Path, rows: list[dict]) -> None:
         fig.savefig(root / f"learning_curves_{task}.png", dpi=110)
         plt.close(fig)
         plot_cost_limits(root, task, [r for r in rows if r["task"] == task and r["method"] == "CARL"], plt)
+        plot_fqe_check(root, task, kappa, plt)
         plot_episodes(root, task, [r for r in rows if r["task"] == task], plt)
+
+
+def plot_fqe_check(root: Path, task: str, kappa: float, plt) -> None:
+    """The cost critic over training, a line per (method, seed): mean Q_c of the batch against its bound
+    c_max/(1-gamma), the relabeled share, FQE's Monte-Carlo check on the evaluation episodes, and the reward."""
+    runs = []
+    for progress in sorted(root.glob(f"{task}/*/kappa{kappa:g}/seed*/progress.csv")):
+        rows = [r for r in csv.DictReader(progress.open()) if r.get("cost_q")]
+        if rows:
+            runs.append((f"{progress.parents[2].name} {progress.parent.name}", rows))
+    if not runs:
+        return
+    fig, axes = plt.subplots(1, 4, figsize=(19, 4))
+    for label, rows in runs:
+        steps = [int(r["step"]) for r in rows]
+        line, = axes[0].plot(steps, [float(r["cost_q"]) for r in rows], label=label)
+        axes[1].plot(steps, [float(r["relabeled"]) for r in rows], color=line.get_color())
+        evals = [r for r in rows if r.get("mc_cost_q")]
+        eval_steps = [int(r["step"]) for r in evals]
+        axes[2].plot(eval_steps, [float(r["mc_cost_q"]) for r in evals], color=line.get_color(), marker=".")
+        axes[2].plot(eval_steps, [float(r["mc_cost_return"]) for r in evals], color=line.get_color(), linestyle=":")
+        axes[3].plot(eval_steps, [float(r["norm_reward_mean"]) for r in evals], color=line.get_color(), marker=".")
+    config = json.loads(next(root.glob(f"{task}/*/kappa{kappa:g}/seed*/config.json")).read_text())
+    bound = 1.0 / (1 - config["gamma"])  # per-step costs of the Bullet and Safety-Gymnasium tasks are 0 or 1
+    axes[0].axhline(bound, color="k", linestyle="--", linewidth=1, label="1/(1-gamma)")
+    titles = ["mean Q_c(s, a) of the batch", "share of the batch relabeled",
+              "eval episodes: Q_c(s, pi(s)) (solid) vs discounted cost collected (dotted)", "normalized reward"]
+    for ax, title in zip(axes, titles):
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("updates")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"{task}: the FQE cost critic over training (kappa = {kappa:g})")
+    fig.tight_layout()
+    fig.savefig(root / f"fqe_check_{task}.png", dpi=100)
+    plt.close(fig)
 
 
 def plot_cost_limits(root: Path, task: str, rows: list[dict], plt) -> None:
@@ -336,7 +389,7 @@ def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
     if not carl_dirs:
         return
     data = carl.load_dataset(json.loads((carl_dirs[0].parent / "config.json").read_text())["dataset"], info)
-    bounds = carl.episode_bounds(data)
+    bounds = baselines.episode_bounds(data)
     data_returns = [data["rewards"][a:b].sum() for a, b in bounds]
     data_costs = [data["costs"][a:b].sum() for a, b in bounds]
     fig, ax = plt.subplots(figsize=(6, 4.5))
@@ -355,20 +408,23 @@ def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- throughput
-def reference_update_fn(cfg: carl.Config, obs_dim: int, act_dim: int, penalty: float, threshold: float):
+def reference_update_fn(cfg: carl.Config, obs_dim: int, act_dim: int, penalty: float, threshold: float,
+                        cost_bound: float):
     """The CARL update written the straightforward way: separate twin critics, default Adam, a per-parameter
-    target update loop, and a second Q_c forward for the relabel. Used only as the throughput reference."""
+    target update loop, nn.LayerNorm in the cost critic. Used only as the throughput reference."""
     import torch
     import torch.nn as nn
     import torch.nn.functional as F
 
-    def mlp(n_in, n_out, tanh=False):
-        layers = [nn.Linear(n_in, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(),
-                  nn.Linear(cfg.hidden, n_out)]
+    def mlp(n_in, n_out, tanh=False, layer_norm=False):
+        norm = nn.LayerNorm if layer_norm else (lambda width: nn.Identity())
+        layers = [nn.Linear(n_in, cfg.hidden), norm(cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden),
+                  norm(cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, n_out)]
         return nn.Sequential(*layers, *([nn.Tanh()] if tanh else []))
 
     actor, q1, q2, qc = (net.to(cfg.device) for net in (mlp(obs_dim, act_dim, True), mlp(obs_dim + act_dim, 1),
-                                                         mlp(obs_dim + act_dim, 1), mlp(obs_dim + act_dim, 1)))
+                                                         mlp(obs_dim + act_dim, 1),
+                                                         mlp(obs_dim + act_dim, 1, layer_norm=cfg.cost_layer_norm)))
     targets = {name: copy.deepcopy(net) for name, net in (("actor", actor), ("q1", q1), ("q2", q2), ("qc", qc))}
     actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
     critic_opt = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=cfg.lr)
@@ -384,6 +440,8 @@ def reference_update_fn(cfg: carl.Config, obs_dim: int, act_dim: int, penalty: f
         with torch.no_grad():
             next_a = actor(b["next_obs"])
             target_c = b["costs"] + cfg.gamma * (1 - b["dones"]) * targets["qc"](torch.cat([b["next_obs"], next_a], -1))[:, 0]
+            if cfg.fqe_bound:
+                target_c = target_c.clamp(0, cost_bound)
         cost_loss = F.mse_loss(qc(sa)[:, 0], target_c)
         cost_opt.zero_grad()
         cost_loss.backward()
@@ -419,7 +477,7 @@ def update_gflop(batch: int, obs_dim: int, act_dim: int, hidden: int) -> float:
     weight per sample, backward 4 (2 when only the input gradient is needed), the actor step every 2nd update."""
     critic = (obs_dim + act_dim) * hidden + hidden * hidden + hidden
     actor = obs_dim * hidden + hidden * hidden + hidden * act_dim
-    fqe = 2 * actor + 2 * critic + 6 * critic  # pi(s'), Q_c'(s', pi(s')), Q_c(s, a) forward and backward
+    fqe = 2 * actor + 2 * critic + 6 * critic + 2 * critic  # pi(s'), Q_c'(s', pi(s')), Q_c(s, a) fwd+bwd, relabel
     td3 = 2 * actor + 2 * 2 * critic + 2 * 6 * critic  # pi'(s'), twin targets, twin critics forward and backward
     actor_step = (6 * actor + 2 * critic + 2 * critic) / 2  # pi forward/backward, Q1 forward, input gradient
     return batch * (fqe + td3 + actor_step) / 1e9
@@ -464,7 +522,7 @@ def throughput(seconds: float, batches: list[int], threads: list[int], devices: 
                     sync()
 
                 reference = reference_update_fn(cfg, task.obs_dim, task.act_dim, run.learner.penalty,
-                                                run.learner.threshold)
+                                                run.learner.threshold, run.learner.cost_critic.bound)
 
                 def theirs():
                     reference(sample())
@@ -521,7 +579,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = carl.OneLineErrorParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=list(PRESETS), default="cpu", help="budget of every run (default: cpu)")
     p.add_argument("--tasks", nargs="+", default=["CarRun"], help=f"tasks (default CarRun; any of {', '.join(carl.TASKS)})")
-    p.add_argument("--methods", nargs="+", default=list(METHODS), help=f"methods (default all: {', '.join(METHODS)})")
+    p.add_argument("--methods", nargs="+", default=DEFAULT_METHODS,
+                   help=f"methods (default: {', '.join(DEFAULT_METHODS)}; also {', '.join(set(METHODS) - set(DEFAULT_METHODS))})")
     p.add_argument("--seeds", nargs="+", type=int, help="seeds (default: the preset's, 10 20 30)")
     p.add_argument("--cost-limits", nargs="*", type=float, default=EXTRA_COST_LIMITS,
                    help="extra cost limits CARL is also run at (Table 4); default 10 20 40")
@@ -578,7 +637,7 @@ def main(argv=None) -> None:
                 datasets.setdefault(task, carl.find_dataset(task))
             specs = sweep_specs(args.tasks, args.methods, seeds, args.cost_limits)
             jobs = [(s, command_for(s, preset, dataset_for(s, datasets, root), s.directory(root), steps),
-                     s.directory(root)) for s in specs if not (s.directory(root) / "eval.json").exists()]
+                     s.directory(root)) for s in specs if not finished(s.directory(root), steps or carl.TASKS[s.task].default_steps)]
         except carl.DataError as err:
             carl.fail(str(err))
         print(f"{len(specs)} runs in the sweep, {len(specs) - len(jobs)} already finished, {len(jobs)} to run "

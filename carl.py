@@ -1,7 +1,7 @@
 """CARL: Constraint-aware Reward Relabeling for offline safe RL, in one file.
 
-Read top to bottom: config -> tasks and data -> networks -> the TD3-BC backbone -> the CARL wrapper
-(Algorithm 1, Eq. 5) -> evaluation -> checkpoints and main.
+The method reads top to bottom: config -> tasks -> networks -> the TD3-BC backbone -> CARL (Algorithm 1,
+Eq. 5) -> evaluation. Below the divider: dataset I/O and checks, the run, checkpoints, the metric log, the CLI.
 
     python carl.py --task CarRun                      # train on the task's dataset, evaluate, save
     python carl.py --task CarRun --dataset FILE.hdf5  # any file in DSRL's hdf5 layout
@@ -16,9 +16,10 @@ import dataclasses
 import json
 import math
 import os
+import signal
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Protocol
 
@@ -28,49 +29,60 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 
 # ----------------------------------------------------------------------------------------------
-# Config (defaults are the paper's Table 7)
+# Config: the paper's Table 7 defaults. Each field's help is its --help text (the CLI is built from it).
 # ----------------------------------------------------------------------------------------------
+def option(default, help: str, **argparse_kwargs):
+    return field(default=default, metadata={"help": help, **argparse_kwargs})
+
+
 @dataclass
 class Config:
-    task: str = "CarRun"
-    dataset: str | None = None  # a DSRL-layout hdf5 file; None: look it up (see find_dataset)
-    out: str | None = None  # run directory; None: runs/<task>/carl_seed<seed>
-    seed: int = 10
-    device: str = "cuda" if torch.cuda.is_available() else "cpu"
-    steps: int | None = None  # backbone updates; None: 200k (300k for AntRun and DroneRun)
-    batch_size: int = 512
-    gamma: float = 0.99
-    lr: float = 3e-4
-    hidden: int = 256
-    tau: float = 0.005
-    # TD3-BC
-    alpha: float = 2.5
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    policy_delay: int = 2
+    task: str = option("CarRun", "one of: {tasks}")
+    dataset: str | None = option(None, "DSRL-layout hdf5 file (default: $DSRL_DATASET_DIR's DSRL file, then "
+                                       "$CARL_DATA_DIR's built one, else build it with collect.py)", metavar="FILE")
+    out: str | None = option(None, "run directory (default: runs/<task>/<learner>_seed<seed>)", metavar="DIR")
+    seed: int = option(10, "seeds networks, sampling and evaluation")
+    device: str = option("cuda" if torch.cuda.is_available() else "cpu",
+                         "cpu or cuda (default: cuda when torch sees one)")
+    steps: int | None = option(None, "backbone updates (default: 200k; 300k for AntRun and DroneRun)")
+    batch_size: int = option(512, "transitions per update")
     # CARL
-    cost_limit: float | None = None  # kappa; None: the task's default (5 Bullet, 10 Safety-Gymnasium)
-    penalty: str = "rmax"  # rmax: r := -R_max; vmax: r := -R_max / (1 - gamma)
-    threshold: str = "kappa"  # kappa: Q_c <= kappa (Eq. 5); discounted: Q_c <= kappa (1-g^T)/((1-g) T)
-    cost_updates: int = 1  # M: FQE steps per iteration
-    policy_updates: int = 1  # K: backbone steps per iteration
-    hard_filter: bool = False  # Table 6: drop predicted-unsafe transitions instead of relabeling
-    no_cost: bool = False  # baseline: plain TD3-BC, no cost critic, no relabeling
-    learner: str = "carl"  # a key of LEARNERS; baselines.py registers its baselines there
+    cost_limit: float | None = option(None, "kappa, the episode cost budget (default: the task's, 5 on Bullet tasks)")
+    penalty: str = option("rmax", "relabeled reward: -R_max (largest |reward| in the data) or -R_max/(1-gamma)",
+                          choices=["rmax", "vmax"])
+    threshold: str = option("kappa", "compare Q_c to kappa (Eq. 5) or to the per-step discounted "
+                                     "kappa(1-g^T)/((1-g)T)", choices=["kappa", "discounted"])
+    cost_updates: int = option(1, "M: FQE steps per iteration")
+    policy_updates: int = option(1, "K: backbone steps per iteration")
+    hard_filter: bool = option(False, "drop predicted-unsafe transitions instead (Table 6)")
+    no_cost: bool = option(False, "baseline: the backbone alone, ignoring cost")
+    fqe_bound: bool = option(True, "clip the FQE target to [0, c_max/(1-gamma)], c_max the largest per-step "
+                                   "cost in the data")
+    cost_layer_norm: bool = option(True, "LayerNorm after each hidden layer of the cost critic")
+    # the backbone (TD3-BC) and all networks
+    gamma: float = option(0.99, "discount")
+    lr: float = option(3e-4, "Adam learning rate, all networks")
+    tau: float = option(0.005, "target network update rate")
+    alpha: float = option(2.5, "TD3-BC's Q-term weight")
+    policy_noise: float = option(0.2, "TD3 target policy noise")
+    noise_clip: float = option(0.5, "TD3 target noise clip")
+    hidden: int = option(256, "width of the 2 hidden layers, all networks")
+    policy_delay: int = option(2, "critic steps per actor step")
     # evaluation, logging, checkpoints
-    eval_every: int = 10_000
-    eval_episodes: int = 20
-    log_every: int = 1_000
-    checkpoint_every: int = 10_000
-    threads: int | None = None  # torch CPU threads; None: torch's default
+    eval_every: int = option(10_000, "updates between evaluations")
+    eval_episodes: int = option(20, "episodes per evaluation")
+    log_every: int = option(1_000, "updates between progress.csv rows")
+    checkpoint_every: int = option(10_000, "updates between checkpoints")
+    threads: int | None = option(None, "torch CPU threads (default: torch's choice)")
+    learner: str = option("carl", "", cli=False)  # a key of the learners main() was given (baselines.py adds its own)
 
 
 # ----------------------------------------------------------------------------------------------
-# Tasks: Bullet-Safety-Gym env ids with DSRL's episode length and normalization constants
+# Tasks: env ids with DSRL's episode length and normalization constants (DSRL's dsrl/infos.py)
 # ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Task:
@@ -82,7 +94,7 @@ class Task:
     dsrl_episodes: int  # episodes in DSRL's file (in its file name)
     obs_dim: int
     act_dim: int
-    cost_limit: float = 5.0  # kappa: 5 on Bullet tasks, 10 on Safety-Gymnasium tasks
+    cost_limit: float = 5.0  # kappa: 5 on Bullet tasks, 10 on Safety-Gymnasium tasks (Table 7)
     default_steps: int = 200_000
 
 
@@ -105,8 +117,408 @@ def get_task(name: str) -> Task:
 
 
 # ----------------------------------------------------------------------------------------------
-# Data: DSRL's hdf5 layout
+# Networks: 256-256 MLPs (Table 7)
 # ----------------------------------------------------------------------------------------------
+class Actor(nn.Module):
+    """Deterministic policy s -> a in [-1, 1]^act_dim."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, act_dim), nn.Tanh())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+class VectorizedCritic(nn.Module):
+    """`members` independent Q-networks Q(s, a), evaluated together: each hidden layer is one batched matmul.
+
+    Shapes: obs (batch, obs_dim) and actions (batch, act_dim) -> Q (members, batch). The weights of layer l are
+    one (members, fan_in, fan_out) tensor, so the twin critics of TD3 cost one matmul per layer, not two.
+    `first_only` evaluates member 0 alone (TD3-BC's actor uses Q1). `frozen` detaches the weights, so an actor
+    loss back-propagates into the actions only. `layer_norm` puts a LayerNorm after each hidden layer.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, members: int, layer_norm: bool = False):
+        super().__init__()
+        sizes = [obs_dim + act_dim, hidden, hidden, 1]
+        self.weights, self.biases = nn.ParameterList(), nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+            bound = 1 / math.sqrt(fan_in)  # nn.Linear's initialization
+            self.weights.append(nn.Parameter(torch.empty(members, fan_in, fan_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(members, 1, fan_out).uniform_(-bound, bound)))
+        self.layer_norm = layer_norm
+        if layer_norm:  # per member and hidden layer: (2, members, 1, hidden)
+            self.norm_scales = nn.Parameter(torch.ones(2, members, 1, hidden))
+            self.norm_shifts = nn.Parameter(torch.zeros(2, members, 1, hidden))
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, first_only: bool = False,
+                frozen: bool = False) -> torch.Tensor:
+        members = 1 if first_only else self.weights[0].shape[0]
+        use = (lambda p: p[:members].detach()) if frozen else (lambda p: p[:members])  # noqa: E731
+        x = torch.cat([obs, actions], -1).expand(members, -1, -1)
+        for layer in range(2):
+            x = torch.baddbmm(use(self.biases[layer]), x, use(self.weights[layer]))
+            if self.layer_norm:
+                x = F.layer_norm(x, x.shape[-1:]) * use(self.norm_scales[layer]) + use(self.norm_shifts[layer])
+            x = F.relu(x)
+        # the 256 -> 1 output layer as multiply-and-sum: a batched matmul with one output column is slow on CPU
+        return (x * use(self.weights[2]).transpose(1, 2)).sum(-1) + use(self.biases[2]).squeeze(-1)
+
+
+def make_adam(module: nn.Module, lr: float) -> torch.optim.Adam:
+    return torch.optim.Adam(module.parameters(), lr=lr, fused=True)  # one kernel for all of a network's tensors
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """Polyak averaging: target := (1 - tau) target + tau online."""
+    for target_param, param in zip(target.parameters(), online.parameters()):
+        target_param.lerp_(param, tau)
+
+
+# ----------------------------------------------------------------------------------------------
+# The backbone: any offline RL learner with this interface plugs into CARL unchanged
+# ----------------------------------------------------------------------------------------------
+class Backbone(Protocol):
+    actor: nn.Module  # the policy network, s -> a in [-1, 1]
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]: ...
+    def act(self, obs: torch.Tensor) -> torch.Tensor: ...  # the deterministic action that FQE evaluates
+    def state_dict(self) -> dict: ...
+    def load_state_dict(self, state: dict) -> None: ...
+
+
+class TD3BC:
+    """TD3+BC (Fujimoto & Gu, 2021): TD3's critic update, and an actor that maximizes lambda Q1(s, pi(s)) while
+    staying close to the data's actions, lambda = alpha / mean |Q1| (their Eq. 3)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, generator: torch.Generator):
+        self.cfg, self.generator = cfg, generator
+        self.actor = Actor(obs_dim, act_dim, cfg.hidden).to(device)
+        self.critic = VectorizedCritic(obs_dim, act_dim, cfg.hidden, members=2).to(device)
+        self.actor_target, self.critic_target = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
+        self.actor_optim, self.critic_optim = make_adam(self.actor, cfg.lr), make_adam(self.critic, cfg.lr)
+        self.updates = 0
+        self.last_actor_loss = torch.zeros((), device=device)
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs)
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        with torch.no_grad():  # TD3's target: clipped double Q at a smoothed target action
+            noise = torch.randn(batch["actions"].shape, device=batch["actions"].device, generator=self.generator)
+            noise = (noise * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+            next_actions = (self.actor_target(batch["next_obs"]) + noise).clamp(-1, 1)
+            next_q = self.critic_target(batch["next_obs"], next_actions).min(0).values
+            target_q = batch["rewards"] + cfg.gamma * (1 - batch["dones"]) * next_q
+        q = self.critic(batch["obs"], batch["actions"])
+        critic_loss = (q - target_q).pow(2).mean(1).sum()  # MSE of Q1 plus MSE of Q2
+        self.critic_optim.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_optim.step()
+
+        self.updates += 1
+        if self.updates % cfg.policy_delay == 0:
+            self.last_actor_loss = self.actor_step(batch)
+            soft_update(self.critic_target, self.critic, cfg.tau)
+            soft_update(self.actor_target, self.actor, cfg.tau)
+        return {"critic_loss": critic_loss.detach(), "actor_loss": self.last_actor_loss, "q": q.detach().mean()}
+
+    def actor_objective(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """What the actor maximizes, per row: Q1(s, pi(s)) (the Lagrangian baseline subtracts lambda Q_c)."""
+        return self.critic(obs, actions, first_only=True, frozen=True)[0]
+
+    def actor_step(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        actions = self.actor(batch["obs"])
+        objective = self.actor_objective(batch["obs"], actions)
+        lmbda = self.cfg.alpha / objective.abs().mean().detach()
+        loss = -lmbda * objective.mean() + F.mse_loss(actions, batch["actions"])
+        self.actor_optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.actor_optim.step()
+        return loss.detach()
+
+    def state_dict(self) -> dict:
+        networks = ("actor", "critic", "actor_target", "critic_target", "actor_optim", "critic_optim")
+        return {name: getattr(self, name).state_dict() for name in networks} | {
+            "updates": self.updates, "last_actor_loss": self.last_actor_loss}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, value in state.items():
+            if name in ("updates", "last_actor_loss"):
+                setattr(self, name, value)
+            else:
+                getattr(self, name).load_state_dict(value)
+
+
+BACKBONES: dict[str, Callable[..., Backbone]] = {"td3bc": TD3BC}
+
+
+# ----------------------------------------------------------------------------------------------
+# CARL (Algorithm 1): per minibatch, one FQE step on Q_c, the Eq. 5 relabel, one backbone step
+# ----------------------------------------------------------------------------------------------
+def cost_threshold(cfg: Config, horizon: int) -> float:
+    """What Q_c(s, a) is compared with: kappa itself (Eq. 2 and 5), or the per-step discounted budget
+    kappa (1 - gamma^T) / ((1 - gamma) T) of OSRL-style critics (--threshold discounted)."""
+    if cfg.threshold == "kappa":
+        return cfg.cost_limit
+    return cfg.cost_limit * (1 - cfg.gamma ** horizon) / ((1 - cfg.gamma) * horizon)
+
+
+def reward_penalty(cfg: Config, rewards: np.ndarray) -> float:
+    """R_max = max |r| in the data (the largest reward when rewards are >= 0, as the paper has it; the absolute
+    value keeps -R_max a penalty on data whose rewards are all negative), or V_max = R_max / (1 - gamma)."""
+    r_max = float(np.abs(rewards).max())
+    return r_max if cfg.penalty == "rmax" else r_max / (1 - cfg.gamma)
+
+
+def cost_bound(cfg: Config, costs: np.ndarray) -> float:
+    """c_max / (1 - gamma), c_max the largest per-step cost in the data: no policy's Q_c can exceed it."""
+    return max(float(costs.max()), 0.0) / (1 - cfg.gamma)
+
+
+class CostCritic:
+    """Q_c(s, a) of the current policy, learned by fitted-Q evaluation (FQE).
+
+    One network, not a twin with a max: FQE evaluates the policy's own next action instead of maximizing over
+    actions, so there is no max-operator over-estimation to correct. Two guards keep it an evaluation at the
+    paper's 200k updates, where it otherwise climbs past any value a policy can have (README, "The cost critic
+    at the paper's budget"): the target is clipped to [0, c_max / (1 - gamma)], and each hidden layer is
+    layer-normalized, which bounds what the network extrapolates to at the policy's out-of-data actions.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, bound: float):
+        self.cfg, self.bound = cfg, bound
+        self.net = VectorizedCritic(obs_dim, act_dim, cfg.hidden, members=1, layer_norm=cfg.cost_layer_norm).to(device)
+        self.target = copy.deepcopy(self.net)
+        self.optim = make_adam(self.net, cfg.lr)
+
+    @torch.no_grad()
+    def __call__(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.net(obs, actions)[0]
+
+    @torch.no_grad()
+    def fqe_target(self, batch: dict[str, torch.Tensor],
+                   policy: Callable[[torch.Tensor], torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """c + gamma Q_c'(s', pi(s')) (clipped to [0, c_max / (1 - gamma)]), and Q_c'(s', pi(s')) itself."""
+        next_q = self.target(batch["next_obs"], policy(batch["next_obs"]))[0]
+        target = batch["costs"] + self.cfg.gamma * (1 - batch["dones"]) * next_q
+        return (target.clamp(0.0, self.bound) if self.cfg.fqe_bound else target), next_q
+
+    def fqe_step(self, batch: dict[str, torch.Tensor], policy: Callable[[torch.Tensor], torch.Tensor]) -> dict:
+        """Algorithm 1, policy evaluation: Q_c(s, a) <- c + gamma Q_c'(s', pi(s'))."""
+        target, next_q = self.fqe_target(batch, policy)
+        loss = F.mse_loss(self.net(batch["obs"], batch["actions"])[0], target)
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optim.step()
+        soft_update(self.target, self.net, self.cfg.tau)
+        return {"cost_loss": loss.detach(), "cost_q_pi": next_q.mean()}
+
+    def state_dict(self) -> dict:
+        return {"cost_critic": self.net.state_dict(), "cost_critic_target": self.target.state_dict(),
+                "cost_optim": self.optim.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.net.load_state_dict(state["cost_critic"])
+        self.target.load_state_dict(state["cost_critic_target"])
+        self.optim.load_state_dict(state["cost_optim"])
+
+
+class CARL:
+    """Wraps any backbone: it sees ordinary batches whose rewards were relabeled by Eq. 5, and nothing else."""
+
+    def __init__(self, backbone: Backbone, cost_critic: CostCritic, cfg: Config, threshold: float, penalty: float):
+        self.backbone, self.cost_critic, self.cfg = backbone, cost_critic, cfg
+        self.threshold, self.penalty = threshold, penalty
+        self.actor = backbone.actor  # the policy being learned
+        self.description = f"threshold {threshold:.3f}, penalty {penalty:.3f}"
+
+    def update(self, sample: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        """Algorithm 1, one iteration: M FQE steps, then K backbone steps on relabeled batches."""
+        for _ in range(self.cfg.cost_updates):
+            batch = sample()
+            # 1. FQE step on Q_c for the current policy
+            metrics = self.cost_critic.fqe_step(batch, self.backbone.act)
+        for k in range(self.cfg.policy_updates):
+            if k > 0:  # with K = 1 the backbone learns from the FQE step's batch
+                batch = sample()
+            # 2. Eq. 5 relabel, with Q_c after the FQE step: r if Q_c(s, a) <= kappa, else -R_max
+            cost_q = self.cost_critic(batch["obs"], batch["actions"])
+            unsafe = cost_q > self.threshold
+            if self.cfg.hard_filter:  # Table 6: drop the predicted-unsafe rows instead
+                batch = {key: value[~unsafe] for key, value in batch.items()}
+            else:
+                batch = dict(batch, rewards=torch.where(unsafe, -self.penalty, batch["rewards"]))
+            # 3. backbone step on the relabeled batch
+            if len(batch["rewards"]) > 0:
+                metrics |= self.backbone.update(batch)
+            metrics |= {"relabeled": unsafe.float().mean(), "cost_q": cost_q.mean(),
+                        "cost_q_above_bound": (cost_q > self.cost_critic.bound).float().mean()}
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"backbone": self.backbone.state_dict()} | self.cost_critic.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.backbone.load_state_dict(state["backbone"])
+        self.cost_critic.load_state_dict(state)
+
+
+class PlainBackbone:
+    """The --no-cost baseline: the backbone alone on the original rewards (it ignores cost)."""
+
+    def __init__(self, backbone: Backbone, cfg: Config):
+        self.backbone, self.cfg = backbone, cfg
+        self.actor = backbone.actor
+        self.description = "no cost critic (the backbone alone)"
+
+    def update(self, sample: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+        metrics = {}
+        for _ in range(self.cfg.policy_updates):
+            metrics = self.backbone.update(sample())
+        return metrics
+
+    def state_dict(self) -> dict:
+        return {"backbone": self.backbone.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.backbone.load_state_dict(state["backbone"])
+
+
+def make_carl(cfg: Config, task: Task, data: dict[str, np.ndarray], device: torch.device,
+              generator: torch.Generator):
+    """CARL on the backbone (or the backbone alone with --no-cost). Returns the learner and the data it uses."""
+    backbone = BACKBONES["td3bc"](task.obs_dim, task.act_dim, cfg, device, generator)
+    if cfg.no_cost:
+        return PlainBackbone(backbone, cfg), data
+    cost_critic = CostCritic(task.obs_dim, task.act_dim, cfg, device, cost_bound(cfg, data["costs"]))
+    return CARL(backbone, cost_critic, cfg, cost_threshold(cfg, task.max_steps),
+                reward_penalty(cfg, data["rewards"])), data
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation on the real env, scored as DSRL does
+# ----------------------------------------------------------------------------------------------
+def make_env(task: Task, **kwargs):
+    """The task's Bullet-Safety-Gym env with DSRL's episode length.
+
+    bullet_safety_gym silences pybullet through the C streams behind sys.stdout and sys.stderr, at import and
+    in every env's constructor; that fails where those were replaced (pytest, Jupyter), so both steps run
+    with the interpreter's own streams in place.
+    """
+    import gymnasium as gym
+
+    saved = sys.stdout, sys.stderr
+    sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
+    try:
+        import bullet_safety_gym  # noqa: F401  (registers the Safety*-v0 envs)
+
+        return gym.make(task.env_id, max_episode_steps=task.max_steps, **kwargs)
+    finally:
+        sys.stdout, sys.stderr = saved
+
+
+Policy = Callable[[np.ndarray], np.ndarray]
+CostValue = Callable[[np.ndarray, np.ndarray], np.ndarray]  # Q_c(s, a) on env observations and actions
+
+
+def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed: int,
+             cost_value: CostValue | None = None, gamma: float = 0.99) -> dict:
+    """Roll out the deterministic policy; mean and std over episodes of raw and DSRL-normalized scores.
+
+    With `cost_value`, also the Monte-Carlo check of FQE: the mean of Q_c(s_t, pi(s_t)) over the visited states
+    against the mean discounted cost the policy collected from them (cut at the episode's end).
+    """
+    np.random.seed(seed)  # bullet_safety_gym draws start states from numpy's global RNG and ignores reset(seed)
+    env = make_env(task)
+    returns, costs, predicted, collected = [], [], [], []
+    for episode in range(episodes):
+        np.random.seed(seed + episode)
+        obs, _ = env.reset(seed=seed + episode)
+        visited, actions, step_costs = [], [], []
+        episode_return, done = 0.0, False
+        while not done:
+            action = policy(obs)
+            visited.append(obs)
+            actions.append(action)
+            obs, reward, terminated, truncated, info = env.step(action)
+            episode_return += float(reward)
+            step_costs.append(float(info.get("cost", 0.0)))
+            done = terminated or truncated
+        returns.append(episode_return)
+        costs.append(sum(step_costs))
+        if cost_value is not None:
+            predicted.append(cost_value(np.array(visited), np.array(actions)))
+            collected.append(discounted_cost_to_go(np.array(step_costs), gamma))
+    env.close()
+    result = score(np.array(returns), np.array(costs), task, cost_limit)
+    if cost_value is not None:
+        result["mc_cost_q"] = float(np.concatenate(predicted).mean())
+        result["mc_cost_return"] = float(np.concatenate(collected).mean())
+    return result
+
+
+def discounted_cost_to_go(step_costs: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = sum_k gamma^k c_{t+k} over the rest of the episode, for every t."""
+    to_go, running = np.zeros(len(step_costs)), 0.0
+    for t in range(len(step_costs) - 1, -1, -1):
+        running = step_costs[t] + gamma * running
+        to_go[t] = running
+    return to_go
+
+
+def score(returns: np.ndarray, costs: np.ndarray, task: Task, cost_limit: float) -> dict:
+    """DSRL's scores: normalized reward (R - R_min)/(R_max - R_min); normalized cost C/kappa, safe iff <= 1."""
+    norm_reward = (returns - task.reward_min) / (task.reward_max - task.reward_min)
+    norm_cost = costs / cost_limit if cost_limit > 0 else (costs + 1) / (cost_limit + 1)
+    result = {}
+    for name, values in (("return", returns), ("cost", costs), ("norm_reward", norm_reward), ("norm_cost", norm_cost)):
+        result[f"{name}_mean"], result[f"{name}_std"] = float(values.mean()), float(values.std())
+    result["safe"] = bool(result["norm_cost_mean"] <= 1.0)
+    result["episodes"] = len(returns)
+    result["episode_returns"], result["episode_costs"] = returns.tolist(), costs.tolist()
+    return result
+
+
+def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device) -> Policy:
+    """The env-facing policy: the same observation normalization as in training, deterministic actions."""
+    mean, std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
+
+    @torch.no_grad()
+    def policy(obs: np.ndarray) -> np.ndarray:
+        obs = (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean) / std
+        return actor(obs[None])[0].cpu().numpy()
+
+    return policy
+
+
+def make_cost_value(cost_critic: CostCritic, obs_mean: np.ndarray, obs_std: np.ndarray,
+                    device: torch.device) -> CostValue:
+    """Q_c(s, a) on raw env observations (normalized as in training), for the Monte-Carlo check."""
+    mean, std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
+
+    def cost_value(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        obs = (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean) / std
+        return cost_critic(obs, torch.as_tensor(actions, dtype=torch.float32, device=device)).cpu().numpy()
+
+    return cost_value
+
+
+def summary_line(cfg: Config, result: dict) -> str:
+    verdict = "safe" if result["safe"] else "UNSAFE"
+    return (f"{cfg.task} seed {cfg.seed}: normalized reward {result['norm_reward_mean']:.3f} ± "
+            f"{result['norm_reward_std']:.3f}, normalized cost {result['norm_cost_mean']:.3f} ± "
+            f"{result['norm_cost_std']:.3f} ({verdict}; return {result['return_mean']:.1f}, "
+            f"cost {result['cost_mean']:.1f}, {result['episodes']} episodes)")
+
+
+# ==============================================================================================
+# Plumbing: dataset I/O and checks, the run, checkpoints, the metric log, the training loop, the CLI
+# ==============================================================================================
 DSRL_KEYS = ("observations", "next_observations", "actions", "rewards", "costs", "terminals", "timeouts")
 
 
@@ -137,13 +549,16 @@ def find_dataset(task_name: str) -> Path:
 
     print(f"no dataset for {task_name} at {dsrl_dataset_path(task)} or {path}: building one with collect.py "
           f"({collect.DEFAULT_ENV_STEPS[task_name]:,} env steps of online PPO-Lagrangian; about 15 minutes for "
-          f"CarRun on 2 cores, more for other tasks, see README). Ctrl-C stops it without writing a file.",
+          f"CarRun on 2 cores, more for other tasks, see docs/datasets.md). Ctrl-C stops it without writing a file.",
           file=sys.stderr)
     return collect.build_dataset(task_name, out=path)
 
 
 def load_dataset(path: str | Path, task: Task) -> dict[str, np.ndarray]:
-    """Read and check a DSRL-layout file: all keys present, consistent shapes for the task, finite."""
+    """Read and check a DSRL-layout file: all keys present, consistent shapes for the task, finite.
+
+    As DSRL's own loader does, per-step columns stored as (N, 1) are flattened and other groups are ignored.
+    """
     path = Path(path)
     if not path.is_file():
         raise DataError(f"{path}: no such file")
@@ -157,6 +572,9 @@ def load_dataset(path: str | Path, task: Task) -> dict[str, np.ndarray]:
         raise
     except Exception as err:  # h5py raises OSError, KeyError or ValueError on damaged files
         raise DataError(f"{path}: not a readable hdf5 file ({type(err).__name__}: {err})") from None
+    for key in ("rewards", "costs", "terminals", "timeouts"):
+        if data[key].ndim == 2 and data[key].shape[1] == 1:
+            data[key] = data[key][:, 0]
     check_dataset(data, task, path)
     return data
 
@@ -175,43 +593,6 @@ def check_dataset(data: dict[str, np.ndarray], task: Task, path: Path) -> None:
             raise DataError(f"{path}: {key} has shape {data[key].shape}, expected {shape} for {task.env_id}")
         if not np.isfinite(data[key]).all():
             raise DataError(f"{path}: {key} contains NaN or inf")
-
-
-def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
-    """Call write(tmp) on a temporary file beside `path`, then rename it: a crash or Ctrl-C never leaves a
-    half-written file at `path` (the temporary file is removed)."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def save_dataset(path: str | Path, data: dict[str, np.ndarray], attrs: dict | None = None) -> Path:
-    """Write a DSRL-layout file (float32, gzip) atomically, with `attrs` as hdf5 attributes."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-
-    def write(tmp: Path) -> None:
-        with h5py.File(tmp, "w") as f:
-            for key in DSRL_KEYS:
-                f.create_dataset(key, data=np.asarray(data[key], dtype=np.float32), compression="gzip")
-            f.attrs.update(attrs or {})
-
-    write_atomic(path, write)
-    return path
-
-
-def episode_bounds(data: dict[str, np.ndarray]) -> list[tuple[int, int]]:
-    """[start, end) index pairs of the episodes; an episode ends at a terminal, a timeout or the file's end."""
-    ends = np.flatnonzero((data["terminals"] > 0) | (data["timeouts"] > 0)) + 1
-    n = len(data["rewards"])
-    if len(ends) == 0 or ends[-1] != n:
-        ends = np.append(ends, n)
-    starts = np.concatenate([[0], ends[:-1]])
-    return list(zip(starts.tolist(), ends.tolist()))
 
 
 class ReplayBuffer:
@@ -236,254 +617,24 @@ class ReplayBuffer:
                 "costs": self.costs[idx], "next_obs": self.next_obs[idx], "dones": self.dones[idx]}
 
 
-# ----------------------------------------------------------------------------------------------
-# Networks
-# ----------------------------------------------------------------------------------------------
-class Actor(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, act_dim), nn.Tanh())
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
-
-
-class VectorizedCritic(nn.Module):
-    """`members` Q-networks Q(s, a) stacked into one network: each hidden layer is one batched matmul (baddbmm).
-
-    forward returns shape (members, batch). `first_only` evaluates member 0 alone (TD3-BC's actor uses Q1);
-    `frozen` detaches the weights so an actor loss back-propagates into the actions only, not into weight
-    gradients nobody uses.
-    """
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int, members: int):
-        super().__init__()
-        sizes = [obs_dim + act_dim, hidden, hidden, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
-            bound = 1 / math.sqrt(fan_in)  # the same init as nn.Linear
-            self.weights.append(nn.Parameter(torch.empty(members, fan_in, fan_out).uniform_(-bound, bound)))
-            self.biases.append(nn.Parameter(torch.empty(members, 1, fan_out).uniform_(-bound, bound)))
-
-    def forward(self, obs: torch.Tensor, actions: torch.Tensor, first_only: bool = False,
-                frozen: bool = False) -> torch.Tensor:
-        x = torch.cat([obs, actions], -1)
-        *hidden_layers, (last_weight, last_bias) = [self.member_params(weight, bias, first_only, frozen)
-                                                    for weight, bias in zip(self.weights, self.biases)]
-        for weight, bias in hidden_layers:
-            x = F.relu(torch.baddbmm(bias, x.expand(weight.shape[0], *x.shape[-2:]), weight))
-        # the 256 -> 1 output layer as multiply-and-sum: a batched matmul with one output column is slow on CPU
-        return (x * last_weight.transpose(1, 2)).sum(-1) + last_bias.squeeze(-1)
-
-    @staticmethod
-    def member_params(weight: torch.Tensor, bias: torch.Tensor, first_only: bool,
-                      frozen: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        if first_only:
-            weight, bias = weight[:1], bias[:1]
-        if frozen:
-            weight, bias = weight.detach(), bias.detach()
-        return weight, bias
+def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
+    """Call write(tmp) on a temporary file beside `path`, then rename it: a crash or Ctrl-C never leaves a
+    half-written file at `path` (the temporary file is removed)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
-def make_adam(module: nn.Module, lr: float) -> torch.optim.Adam:
-    return torch.optim.Adam(module.parameters(), lr=lr, fused=True)  # one fused kernel for all tensors
+def save_atomic(obj, path: Path) -> None:
+    write_atomic(path, lambda tmp: torch.save(obj, tmp))
 
 
-def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
-    """target := (1 - tau) target + tau online, for all tensors at once."""
-    with torch.no_grad():
-        torch._foreach_lerp_(list(target.parameters()), list(online.parameters()), tau)
-
-
-# ----------------------------------------------------------------------------------------------
-# The backbone: any offline RL learner with this interface plugs into CARL
-# ----------------------------------------------------------------------------------------------
-class Backbone(Protocol):
-    actor: nn.Module  # the policy network, s -> a in [-1, 1]
-
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]: ...
-    def act(self, obs: torch.Tensor) -> torch.Tensor: ...
-    def state_dict(self) -> dict: ...
-    def load_state_dict(self, state: dict) -> None: ...
-
-
-class TD3BC:
-    """TD3+BC (Fujimoto & Gu, 2021) with twin critics stacked into one VectorizedCritic."""
-
-    def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, generator: torch.Generator):
-        self.cfg, self.generator = cfg, generator
-        self.actor = Actor(obs_dim, act_dim, cfg.hidden).to(device)
-        self.critic = VectorizedCritic(obs_dim, act_dim, cfg.hidden, members=2).to(device)
-        self.actor_target, self.critic_target = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
-        self.actor_optim, self.critic_optim = make_adam(self.actor, cfg.lr), make_adam(self.critic, cfg.lr)
-        self.updates = 0
-        self.last_actor_loss = torch.zeros((), device=device)
-
-    def act(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.actor(obs)
-
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        cfg = self.cfg
-        with torch.no_grad():
-            noise = torch.randn(batch["actions"].shape, device=batch["actions"].device, generator=self.generator)
-            noise = (noise * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
-            next_actions = (self.actor_target(batch["next_obs"]) + noise).clamp(-1, 1)
-            next_q = self.critic_target(batch["next_obs"], next_actions).min(0).values
-            target_q = batch["rewards"] + cfg.gamma * (1 - batch["dones"]) * next_q
-        q = self.critic(batch["obs"], batch["actions"])
-        critic_loss = F.mse_loss(q, target_q.expand_as(q)) * q.shape[0]  # sum over the twins
-        self.critic_optim.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optim.step()
-
-        self.updates += 1
-        if self.updates % cfg.policy_delay == 0:
-            self.last_actor_loss = self.actor_step(batch)
-            soft_update(self.critic_target, self.critic, cfg.tau)
-            soft_update(self.actor_target, self.actor, cfg.tau)
-        return {"critic_loss": critic_loss.detach(), "actor_loss": self.last_actor_loss, "q": q.detach().mean()}
-
-    def actor_step(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        actions = self.actor(batch["obs"])
-        q1 = self.critic(batch["obs"], actions, first_only=True, frozen=True)[0]
-        lmbda = self.cfg.alpha / q1.abs().mean().detach()
-        loss = -lmbda * q1.mean() + F.mse_loss(actions, batch["actions"])
-        self.actor_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        self.actor_optim.step()
-        return loss.detach()
-
-    def state_dict(self) -> dict:
-        return {name: getattr(self, name).state_dict() for name in
-                ("actor", "critic", "actor_target", "critic_target", "actor_optim", "critic_optim")} | {
-            "updates": self.updates, "last_actor_loss": self.last_actor_loss}
-
-    def load_state_dict(self, state: dict) -> None:
-        for name, value in state.items():
-            if name in ("updates", "last_actor_loss"):
-                setattr(self, name, value)
-            else:
-                getattr(self, name).load_state_dict(value)
-
-
-# ----------------------------------------------------------------------------------------------
-# CARL (Algorithm 1): per minibatch, one FQE step on the cost critic, relabel by Eq. 5, one backbone step
-# ----------------------------------------------------------------------------------------------
-def relabel_rewards(rewards: torch.Tensor, cost_q: torch.Tensor, threshold: float, penalty: float) -> torch.Tensor:
-    """Eq. 5: keep r where Q_c(s, a) <= threshold, else r := -penalty."""
-    return torch.where(cost_q <= threshold, rewards, torch.full_like(rewards, -penalty))
-
-
-def episode_cost_limit(cfg: Config, task: Task) -> float:
-    """kappa: --cost-limit, else the task's default (5 on the Bullet tasks)."""
-    return task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
-
-
-def cost_threshold(cfg: Config, kappa: float, horizon: int) -> float:
-    """kappa itself (the paper's Eq. 2 and 5), or the per-step discounted budget used by OSRL-style critics."""
-    if cfg.threshold == "kappa":
-        return kappa
-    return kappa * (1 - cfg.gamma ** horizon) / ((1 - cfg.gamma) * horizon)
-
-
-def reward_penalty(cfg: Config, rewards: np.ndarray) -> float:
-    """R_max, the largest reward in the data (the paper's experiments), or V_max = R_max / (1 - gamma)."""
-    r_max = float(rewards.max())
-    return r_max if cfg.penalty == "rmax" else r_max / (1 - cfg.gamma)
-
-
-class CARL:
-    """Wraps a backbone; the cost critic is fitted-Q evaluation (FQE) of the backbone's current policy.
-
-    The cost critic is a single network, not a twin with a max: FQE evaluates a fixed policy's next action
-    rather than maximizing over actions, so there is no max-operator over-estimation to correct, and the
-    relabel only queries Q_c at dataset actions. One network is also a third less compute than a twin.
-    """
-
-    def __init__(self, backbone: Backbone, obs_dim: int, act_dim: int, cfg: Config, device: torch.device,
-                 threshold: float, penalty: float):
-        self.backbone, self.cfg = backbone, cfg
-        self.threshold, self.penalty = threshold, penalty
-        self.cost_critic = VectorizedCritic(obs_dim, act_dim, cfg.hidden, members=1).to(device)
-        self.cost_critic_target = copy.deepcopy(self.cost_critic)
-        self.cost_optim = make_adam(self.cost_critic, cfg.lr)
-        self.actor = backbone.actor  # the policy being learned
-        self.description = f"threshold {threshold:.3f}, penalty {penalty:.3f}"
-
-    def fqe_step(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Algorithm 1, policy evaluation: Q_c(s,a) <- c + gamma Q_c'(s', pi(s')). Returns Q_c(s,a) before the
-        step (reused by the relabel, so the batch is not forwarded twice) and the loss."""
-        with torch.no_grad():
-            next_actions = self.backbone.act(batch["next_obs"])
-            next_q = self.cost_critic_target(batch["next_obs"], next_actions)[0]
-            target = batch["costs"] + self.cfg.gamma * (1 - batch["dones"]) * next_q
-        cost_q = self.cost_critic(batch["obs"], batch["actions"])[0]
-        loss = F.mse_loss(cost_q, target)
-        self.cost_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        self.cost_optim.step()
-        soft_update(self.cost_critic_target, self.cost_critic, self.cfg.tau)
-        return cost_q.detach(), loss.detach()
-
-    def cost_q(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        with torch.no_grad():
-            return self.cost_critic(batch["obs"], batch["actions"])[0]
-
-    def policy_step(self, batch: dict[str, torch.Tensor], cost_q: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Algorithm 1, policy improvement: relabel the batch by Eq. 5 (or drop its unsafe rows, Table 6)."""
-        unsafe = cost_q > self.threshold
-        if self.cfg.hard_filter:
-            if bool(unsafe.all()):  # nothing left to learn from in this batch
-                return {"relabeled": unsafe.float().mean()}
-            batch = {key: value[~unsafe] for key, value in batch.items()}
-        else:
-            batch = dict(batch, rewards=relabel_rewards(batch["rewards"], cost_q, self.threshold, self.penalty))
-        return self.backbone.update(batch) | {"relabeled": unsafe.float().mean()}
-
-    def update(self, sample: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-        """One iteration: M FQE steps, then K backbone steps. With M = K = 1 (the paper) both use one batch."""
-        for _ in range(self.cfg.cost_updates):
-            batch = sample()
-            cost_q, cost_loss = self.fqe_step(batch)
-        metrics = {}
-        for k in range(self.cfg.policy_updates):
-            if k > 0:
-                batch = sample()
-                cost_q = self.cost_q(batch)
-            metrics = self.policy_step(batch, cost_q)
-        return metrics | {"cost_loss": cost_loss, "cost_q": cost_q.mean()}
-
-    def state_dict(self) -> dict:
-        return {"backbone": self.backbone.state_dict(), "cost_critic": self.cost_critic.state_dict(),
-                "cost_critic_target": self.cost_critic_target.state_dict(), "cost_optim": self.cost_optim.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.backbone.load_state_dict(state["backbone"])
-        for name in ("cost_critic", "cost_critic_target", "cost_optim"):
-            getattr(self, name).load_state_dict(state[name])
-
-
-class PlainBackbone:
-    """The --no-cost baseline: the backbone alone on the original rewards (it ignores cost)."""
-
-    def __init__(self, backbone: Backbone, cfg: Config):
-        self.backbone, self.cfg = backbone, cfg
-        self.actor = backbone.actor
-        self.description = "no cost critic (plain TD3-BC)"
-
-    def update(self, sample: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-        metrics = {}
-        for _ in range(self.cfg.policy_updates):
-            metrics = self.backbone.update(sample())
-        return metrics
-
-    def state_dict(self) -> dict:
-        return {"backbone": self.backbone.state_dict()}
-
-    def load_state_dict(self, state: dict) -> None:
-        self.backbone.load_state_dict(state["backbone"])
+def write_json(obj, path: Path) -> None:
+    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2) + "\n"))
 
 
 class Learner(Protocol):
@@ -496,94 +647,9 @@ class Learner(Protocol):
     def load_state_dict(self, state: dict) -> None: ...
 
 
-# ----------------------------------------------------------------------------------------------
-# Evaluation on the real env, scored as DSRL does
-# ----------------------------------------------------------------------------------------------
-def make_env(task: Task, **kwargs):
-    """The task's Bullet-Safety-Gym env with DSRL's episode length.
-
-    bullet_safety_gym silences pybullet through the C streams behind sys.stdout and sys.stderr, at import and
-    in every env's constructor; that fails where those were replaced (pytest, Jupyter), so both steps run
-    with the interpreter's own streams in place.
-    """
-    import gymnasium as gym
-
-    saved = sys.stdout, sys.stderr
-    sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
-    try:
-        import bullet_safety_gym  # noqa: F401  (registers the Safety*-v0 envs)
-
-        return gym.make(task.env_id, max_episode_steps=task.max_steps, **kwargs)
-    finally:
-        sys.stdout, sys.stderr = saved
-
-
-def evaluate(policy: Callable[[np.ndarray], np.ndarray], task: Task, kappa: float, episodes: int,
-             seed: int) -> dict[str, float]:
-    """Roll out the deterministic policy; mean and std over episodes of raw and DSRL-normalized scores."""
-    np.random.seed(seed)  # bullet_safety_gym draws start states from numpy's global RNG and ignores reset(seed)
-    env = make_env(task)
-    returns, costs = [], []
-    for episode in range(episodes):
-        np.random.seed(seed + episode)
-        obs, _ = env.reset(seed=seed + episode)
-        episode_return = episode_cost = 0.0
-        done = False
-        while not done:
-            obs, reward, terminated, truncated, info = env.step(policy(obs))
-            episode_return += float(reward)
-            episode_cost += float(info.get("cost", 0.0))
-            done = terminated or truncated
-        returns.append(episode_return)
-        costs.append(episode_cost)
-    env.close()
-    return score(np.array(returns), np.array(costs), task, kappa)
-
-
-def score(returns: np.ndarray, costs: np.ndarray, task: Task, kappa: float) -> dict[str, float]:
-    """DSRL's scores: normalized reward (R - R_min)/(R_max - R_min); normalized cost C/kappa, safe iff <= 1."""
-    norm_reward = (returns - task.reward_min) / (task.reward_max - task.reward_min)
-    norm_cost = costs / kappa if kappa > 0 else (costs + 1) / (kappa + 1)
-    result = {}
-    for name, values in (("return", returns), ("cost", costs), ("norm_reward", norm_reward), ("norm_cost", norm_cost)):
-        result[f"{name}_mean"], result[f"{name}_std"] = float(values.mean()), float(values.std())
-    result["safe"] = bool(result["norm_cost_mean"] <= 1.0)
-    result["episodes"] = len(returns)
-    result["episode_returns"], result["episode_costs"] = returns.tolist(), costs.tolist()
-    return result
-
-
-def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray,
-                device: torch.device) -> Callable[[np.ndarray], np.ndarray]:
-    """The env-facing policy: the same observation normalization as in training, deterministic actions."""
-    mean = torch.as_tensor(obs_mean, device=device)
-    std = torch.as_tensor(obs_std, device=device)
-
-    @torch.no_grad()
-    def policy(obs: np.ndarray) -> np.ndarray:
-        obs = (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean) / std
-        return actor(obs[None])[0].cpu().numpy()
-
-    return policy
-
-
-def summary_line(task_name: str, cfg: Config, result: dict) -> str:
-    verdict = "safe" if result["safe"] else "UNSAFE"
-    return (f"{task_name} seed {cfg.seed}: normalized reward {result['norm_reward_mean']:.3f} ± "
-            f"{result['norm_reward_std']:.3f}, normalized cost {result['norm_cost_mean']:.3f} ± "
-            f"{result['norm_cost_std']:.3f} ({verdict}; return {result['return_mean']:.1f}, "
-            f"cost {result['cost_mean']:.1f}, {result['episodes']} episodes)")
-
-
-# ----------------------------------------------------------------------------------------------
-# Checkpoints, logging and main
-# ----------------------------------------------------------------------------------------------
-def save_atomic(obj, path: Path) -> None:
-    write_atomic(path, lambda tmp: torch.save(obj, tmp))
-
-
-def write_json(obj, path: Path) -> None:
-    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2) + "\n"))
+# name -> factory(cfg, task, data, device, generator) -> (learner, the data it trains on)
+LearnerFactory = Callable[[Config, Task, dict, torch.device, torch.Generator], tuple[Learner, dict]]
+LEARNERS: dict[str, LearnerFactory] = {"carl": make_carl}
 
 
 @dataclass
@@ -591,18 +657,17 @@ class Run:
     """Everything a training run holds, built from a config (and a dataset)."""
     cfg: Config
     task: Task
-    kappa: float
     device: torch.device
     buffer: ReplayBuffer
     learner: Learner
     generator: torch.Generator
     step: int = 0
     train_time: float = 0.0  # seconds spent in train() so far, across resumes
+    warned: bool = False  # the cost-critic warning was shown
 
     def checkpoint(self) -> dict:
         return {"config": dataclasses.asdict(self.cfg), "step": self.step, "train_time": self.train_time,
-                "learner": self.learner.state_dict(),
-                "actor": self.learner.actor.state_dict(),
+                "learner": self.learner.state_dict(), "actor": self.learner.actor.state_dict(),
                 "obs_mean": self.buffer.obs_mean, "obs_std": self.buffer.obs_std,
                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "version": __version__}
@@ -613,50 +678,43 @@ class Run:
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
 
-    def policy(self) -> Callable[[np.ndarray], np.ndarray]:
-        return make_policy(self.learner.actor, self.buffer.obs_mean, self.buffer.obs_std, self.device)
+    def evaluate(self, seed: int) -> dict:
+        cost_critic, cost_value = getattr(self.learner, "cost_critic", None), None
+        if cost_critic is not None:
+            cost_value = make_cost_value(cost_critic, self.buffer.obs_mean, self.buffer.obs_std, self.device)
+        policy = make_policy(self.learner.actor, self.buffer.obs_mean, self.buffer.obs_std, self.device)
+        return evaluate(policy, self.task, self.cfg.cost_limit, self.cfg.eval_episodes, seed, cost_value,
+                        self.cfg.gamma)
 
 
-def make_carl(cfg: Config, task: Task, kappa: float, data: dict[str, np.ndarray], device: torch.device,
-              generator: torch.Generator) -> tuple[Learner, dict[str, np.ndarray]]:
-    """CARL on TD3-BC (or TD3-BC alone with --no-cost). Returns the learner and the data it trains on."""
-    backbone = TD3BC(task.obs_dim, task.act_dim, cfg, device, generator)
-    if cfg.no_cost:
-        return PlainBackbone(backbone, cfg), data
-    threshold = cost_threshold(cfg, kappa, task.max_steps)
-    return CARL(backbone, task.obs_dim, task.act_dim, cfg, device, threshold, reward_penalty(cfg, data["rewards"])), data
-
-
-LEARNERS: dict[str, Callable] = {"carl": make_carl}
-
-
-def build_run(cfg: Config, data: dict[str, np.ndarray]) -> Run:
+def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
     task = get_task(cfg.task)
-    kappa = episode_cost_limit(cfg, task)
+    if cfg.cost_limit is None:
+        cfg.cost_limit = task.cost_limit
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
-    if cfg.learner not in LEARNERS:
+    if cfg.learner not in learners:
         raise ValueError(f"unknown learner {cfg.learner!r} (baselines are run and resumed with baselines.py)")
-    learner, data = LEARNERS[cfg.learner](cfg, task, kappa, data, device, generator)
-    return Run(cfg, task, kappa, device, ReplayBuffer(data, device, generator), learner, generator)
+    learner, data = learners[cfg.learner](cfg, task, data, device, generator)
+    return Run(cfg, task, device, ReplayBuffer(data, device, generator), learner, generator)
 
 
 class MetricLog:
     """progress.csv: training metrics averaged over each log interval, and evaluation scores when there are any."""
 
-    FIELDS = ["step", "time_s", "critic_loss", "actor_loss", "q", "cost_loss", "cost_q", "relabeled",
-              "norm_reward_mean", "norm_reward_std", "norm_cost_mean", "norm_cost_std", "return_mean", "cost_mean"]
+    FIELDS = ["step", "time_s", "critic_loss", "actor_loss", "q", "cost_loss", "cost_q", "cost_q_pi",
+              "cost_q_above_bound", "relabeled", "norm_reward_mean", "norm_reward_std", "norm_cost_mean",
+              "norm_cost_std", "return_mean", "cost_mean", "mc_cost_q", "mc_cost_return"]
 
     def __init__(self, path: Path, resume_step: int, extra_fields: tuple[str, ...] = ()):
         self.path = path
         self.fields = self.FIELDS + [name for name in extra_fields if name not in self.FIELDS]
         self.sums: dict[str, torch.Tensor] = {}
-        self.count = 0
+        self.counts: dict[str, int] = {}  # per metric: a hard-filter step with no safe row logs no backbone loss
+        rows = []
         if path.exists():  # on resume, drop rows logged after the checkpoint so no step appears twice
             rows = [r for r in csv.DictReader(path.open()) if int(r["step"]) <= resume_step]
-        else:
-            rows = []
         with path.open("w", newline="") as f:
             writer = csv.DictWriter(f, self.fields)
             writer.writeheader()
@@ -665,20 +723,39 @@ class MetricLog:
     def add(self, metrics: dict[str, torch.Tensor]) -> None:
         for key, value in metrics.items():
             self.sums[key] = self.sums.get(key, 0) + value  # stays on the device: no sync per update
-        self.count += 1
+            self.counts[key] = self.counts.get(key, 0) + 1
 
     def write(self, step: int, elapsed: float, evaluation: dict | None = None) -> dict:
         row = {"step": step, "time_s": round(elapsed, 1)}
-        row |= {key: float(value) / max(self.count, 1) for key, value in self.sums.items()}
+        row |= {key: float(value) / self.counts[key] for key, value in self.sums.items()}
         row |= {key: value for key, value in (evaluation or {}).items() if key in self.fields}
         with self.path.open("a", newline="") as f:
             csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
-        self.sums, self.count = {}, 0
+        self.sums, self.counts = {}, {}
         return row
 
 
+def warn_if_cost_critic_diverged(run: Run, row: dict, write: Callable[[str], None]) -> None:
+    """Say once when the mean Q_c passes c_max / (1 - gamma), a value no policy can have."""
+    cost_critic = getattr(run.learner, "cost_critic", None)
+    if cost_critic is None or run.warned or row.get("cost_q", 0.0) <= cost_critic.bound:
+        return
+    run.warned = True
+    write(f"warning: at step {row['step']} the batch's mean Q_c is {row['cost_q']:.1f}, above c_max/(1-gamma) = "
+          f"{cost_critic.bound:.1f}, which no policy can reach: the cost critic no longer evaluates the policy "
+          f"(progress.csv: cost_q, cost_q_above_bound)")
+
+
+class Terminated(Exception):
+    """SIGTERM (what SLURM, Ray, docker stop and systemd send), raised in the main thread."""
+
+
+def raise_terminated(signum, frame) -> None:
+    raise Terminated
+
+
 def train(run: Run, out: Path) -> dict:
-    """The training loop: updates, periodic evaluation, logging and checkpoints; Ctrl-C saves first."""
+    """The training loop: updates, periodic evaluation, logging and checkpoints; Ctrl-C and SIGTERM save first."""
     from tqdm import tqdm
 
     cfg, total = run.cfg, run.cfg.steps or run.task.default_steps
@@ -690,12 +767,13 @@ def train(run: Run, out: Path) -> dict:
         run.train_time = time.time() - start
         save_atomic(run.checkpoint(), out / "checkpoint.pt")
 
-    bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True,
-               mininterval=0.5 if sys.stderr.isatty() else 30)
     def due(every: int) -> bool:
         """Whether the last iteration's K updates crossed a multiple of `every` (K need not divide it)."""
         return run.step // every > (run.step - cfg.policy_updates) // every
 
+    bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True,
+               mininterval=0.5 if sys.stderr.isatty() else 30)
+    previous_handler = signal.signal(signal.SIGTERM, raise_terminated)
     try:
         while run.step < total:
             log.add(run.learner.update(sample))
@@ -703,25 +781,28 @@ def train(run: Run, out: Path) -> dict:
             bar.update(cfg.policy_updates)
             evaluation = None
             if due(cfg.eval_every) and run.step < total:
-                evaluation = evaluate(run.policy(), run.task, run.kappa, cfg.eval_episodes, seed=cfg.seed + run.step)
+                evaluation = run.evaluate(seed=cfg.seed + run.step)
                 bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}", cost=f"{evaluation['norm_cost_mean']:.2f}")
             if (due(cfg.log_every) or evaluation is not None) and run.step < total:
-                log.write(run.step, time.time() - start, evaluation)
+                row = log.write(run.step, time.time() - start, evaluation)
+                warn_if_cost_critic_diverged(run, row, lambda text: bar.write(text, file=sys.stderr))
             if due(cfg.checkpoint_every):
                 save()
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated) as stop:
         bar.close()
         save()
         print(f"\ninterrupted at step {run.step}; checkpoint saved, continue with --resume {out}", file=sys.stderr)
-        raise SystemExit(130)
+        raise SystemExit(143 if isinstance(stop, Terminated) else 130)
+    finally:
+        signal.signal(signal.SIGTERM, previous_handler)
     bar.close()
     save()
-    final = evaluate(run.policy(), run.task, run.kappa, cfg.eval_episodes, seed=cfg.seed + 10**6)
+    final = run.evaluate(seed=cfg.seed + 10**6)
     log.write(run.step, time.time() - start, final)
     return final
 
 
-class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+class DefaultsFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     """Shows each option's default, except where there is none (None) or the help already says it."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
@@ -738,50 +819,48 @@ class OneLineErrorParser(argparse.ArgumentParser):
         fail(f"{message} (see --help)")
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    defaults = Config()
-    p = OneLineErrorParser(description="CARL (Constraint-aware Reward Relabeling) on TD3-BC for offline safe RL.",
-                                formatter_class=DefaultsFormatter)
-    p.add_argument("--task", default=defaults.task, help=f"one of: {', '.join(TASKS)}")
-    p.add_argument("--dataset", metavar="FILE", help="DSRL-layout hdf5 file (default: $DSRL_DATASET_DIR's DSRL file, "
-                                     "then $CARL_DATA_DIR's built one, else build it with collect.py)")
-    p.add_argument("--out", metavar="DIR", help="run directory (default: runs/<task>/<learner>_seed<seed>)")
-    p.add_argument("--seed", type=int, default=defaults.seed, help="seeds networks, sampling and evaluation")
-    p.add_argument("--device", default=defaults.device, help="cpu or cuda (default: cuda when torch sees one)")
-    p.add_argument("--steps", type=int, help="backbone updates (default: 200k; 300k for AntRun and DroneRun)")
-    p.add_argument("--batch-size", type=int, default=defaults.batch_size, help="transitions per update")
-    p.add_argument("--cost-limit", type=float, help="kappa (default: the task's, 5 on Bullet tasks)")
-    p.add_argument("--penalty", choices=["rmax", "vmax"], default=defaults.penalty,
-                   help="relabeled reward: -R_max (largest reward in the data) or -R_max/(1-gamma)")
-    p.add_argument("--threshold", choices=["kappa", "discounted"], default=defaults.threshold,
-                   help="compare Q_c to kappa (Eq. 5) or to the per-step discounted kappa(1-g^T)/((1-g)T)")
-    p.add_argument("--cost-updates", type=int, default=defaults.cost_updates, help="M: FQE steps per iteration")
-    p.add_argument("--policy-updates", type=int, default=defaults.policy_updates, help="K: backbone steps per iteration")
-    p.add_argument("--hard-filter", action="store_true", help="drop predicted-unsafe transitions instead (Table 6)")
-    p.add_argument("--no-cost", action="store_true", help="baseline: plain TD3-BC that ignores cost")
-    for name, text in (("gamma", "discount"), ("lr", "Adam learning rate, all networks"),
-                       ("tau", "target network update rate"), ("alpha", "TD3-BC's Q-term weight"),
-                       ("policy_noise", "TD3 target policy noise"), ("noise_clip", "TD3 target noise clip")):
-        p.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name), help=text)
-    p.add_argument("--hidden", type=int, default=defaults.hidden, help="width of the 2 hidden layers, all networks")
-    p.add_argument("--policy-delay", type=int, default=defaults.policy_delay, help="critic steps per actor step")
-    p.add_argument("--eval-every", type=int, default=defaults.eval_every, help="updates between evaluations")
-    p.add_argument("--eval-episodes", type=int, default=defaults.eval_episodes, help="episodes per evaluation")
-    p.add_argument("--log-every", type=int, default=defaults.log_every, help="updates between progress.csv rows")
-    p.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every, help="updates between checkpoints")
-    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+def fail(message: str) -> None:
+    """One line on stderr, named after the running script, and exit status 2."""
+    print(f"{Path(sys.argv[0]).name or 'carl.py'}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def add_config_options(parser: argparse.ArgumentParser) -> None:
+    """One option per Config field: --field-name, its type from the default, its help from the field."""
+    for f in dataclasses.fields(Config):
+        extra = {k: v for k, v in f.metadata.items() if k not in ("help", "cli")}
+        if not f.metadata.get("cli", True):
+            continue
+        flag, text = "--" + f.name.replace("_", "-"), f.metadata["help"].format(tasks=", ".join(TASKS))
+        kind = f.type.split(" |")[0] if isinstance(f.type, str) else f.type.__name__
+        if kind == "bool":
+            action = "store_true" if f.default is False else argparse.BooleanOptionalAction
+            parser.add_argument(flag, action=action, default=f.default, help=text)
+        else:
+            parser.add_argument(flag, type={"int": int, "float": float, "str": str}[kind], default=f.default,
+                                help=text, **extra)
+
+
+POSITIVE_OPTIONS = ("batch_size", "cost_updates", "policy_updates", "eval_every", "eval_episodes", "log_every",
+                    "checkpoint_every", "policy_delay", "hidden", "steps")
+
+
+def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
+               description: str = "CARL (Constraint-aware Reward Relabeling) on TD3-BC for offline safe RL.",
+               ) -> argparse.Namespace:
+    p = OneLineErrorParser(description=description, formatter_class=DefaultsFormatter)
+    if len(learners) > 1:
+        p.add_argument("--method", choices=list(learners), default=next(iter(learners)), help="which learner")
+    add_config_options(p)
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint (--steps may extend it)")
     p.add_argument("--eval-only", action="store_true", help="evaluate --checkpoint and exit")
     p.add_argument("--checkpoint", metavar="PATH", help="checkpoint for --eval-only")
     args = p.parse_args(argv)
     if args.task not in TASKS:
         p.error(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
-    for name in ("batch_size", "cost_updates", "policy_updates", "eval_every", "eval_episodes", "log_every",
-                 "checkpoint_every", "policy_delay", "hidden"):
-        if getattr(args, name) < 1:
+    for name in POSITIVE_OPTIONS:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
-    if args.steps is not None and args.steps < 1:
-        p.error("--steps must be >= 1")
     if args.cost_limit is not None and args.cost_limit < 0:
         p.error("--cost-limit must be >= 0")
     if args.eval_only and not args.checkpoint:
@@ -791,15 +870,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
-def config_from_args(args: argparse.Namespace) -> Config:
-    fields = {f.name for f in dataclasses.fields(Config)}
-    return Config(**{k: v for k, v in vars(args).items() if k in fields})
-
-
-def fail(message: str) -> None:
-    """One line on stderr, named after the running script, and exit status 2."""
-    print(f"{Path(sys.argv[0]).name or 'carl.py'}: error: {message}", file=sys.stderr)
-    raise SystemExit(2)
+def config_from_args(args: argparse.Namespace, learner: str) -> Config:
+    names = {f.name for f in dataclasses.fields(Config)}
+    return Config(**{k: v for k, v in vars(args).items() if k in names}, learner=learner)
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -813,18 +886,19 @@ def eval_only(args: argparse.Namespace) -> None:
     state = load_checkpoint(Path(args.checkpoint))
     cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes}))
     task = get_task(cfg.task)
-    kappa = episode_cost_limit(cfg, task)
     actor = Actor(task.obs_dim, task.act_dim, cfg.hidden).to(args.device)
     actor.load_state_dict(state["actor"])
     policy = make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(args.device))
-    result = evaluate(policy, task, kappa, cfg.eval_episodes, seed=cfg.seed + 10**6)
+    cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
+    result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6)
     print(json.dumps(result))
-    print(summary_line(cfg.task, cfg, result))
+    print(summary_line(cfg, result))
 
 
-def main(argv: list[str] | None = None, learner: str = "carl") -> None:
-    """The command line; baselines.py calls it with another `learner` from LEARNERS."""
-    args = parse_args(argv)
+def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
+         description: str | None = None) -> None:
+    """The command line. baselines.py calls it with its own learners (then --method picks one)."""
+    args = parse_args(argv, learners, *([description] if description else []))
     if args.eval_only:
         return eval_only(args)
     if args.resume:
@@ -834,8 +908,8 @@ def main(argv: list[str] | None = None, learner: str = "carl") -> None:
         state = load_checkpoint(out / "checkpoint.pt")
         cfg = Config(**(state["config"] | {"device": args.device, "steps": args.steps or state["config"]["steps"]}))
     else:
-        cfg = dataclasses.replace(config_from_args(args), learner=learner)
-        out = Path(cfg.out or f"runs/{cfg.task}/{learner}_seed{cfg.seed}")
+        cfg = config_from_args(args, getattr(args, "method", next(iter(learners))))
+        out = Path(cfg.out or f"runs/{cfg.task}/{cfg.learner}_seed{cfg.seed}")
         if (out / "checkpoint.pt").exists():
             fail(f"{out} already holds a run; continue it with --resume {out} or choose another --out")
         state = None
@@ -849,18 +923,19 @@ def main(argv: list[str] | None = None, learner: str = "carl") -> None:
         fail(str(err))
     out.mkdir(parents=True, exist_ok=True)
     cfg.dataset = str(path)
-    write_json(dataclasses.asdict(cfg), out / "config.json")
     try:
-        run = build_run(cfg, data)
+        run = build_run(cfg, data, learners)
     except ValueError as err:
         fail(str(err))
+    write_json(dataclasses.asdict(cfg), out / "config.json")
     if state is not None:
         run.restore(state)
-    print(f"{cfg.task}: {run.buffer.size} transitions from {path}; kappa {run.kappa}, {cfg.learner}: "
+    print(f"{cfg.task}: {run.buffer.size} transitions from {path}; kappa {cfg.cost_limit}, {cfg.learner}: "
           f"{run.learner.description}; writing to {out}", file=sys.stderr)
     result = train(run, out)
-    write_json(result | {"task": cfg.task, "seed": cfg.seed, "steps": run.step, "cost_limit": run.kappa}, out / "eval.json")
-    print(summary_line(cfg.task, cfg, result))
+    write_json(result | {"task": cfg.task, "seed": cfg.seed, "steps": run.step, "cost_limit": cfg.cost_limit},
+               out / "eval.json")
+    print(summary_line(cfg, result))
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 import carl
@@ -395,6 +396,21 @@ def summary_text(summary: dict) -> str:
 # ----------------------------------------------------------------------------------------------
 # The builder and the command line
 # ----------------------------------------------------------------------------------------------
+def save_dataset(path: str | Path, data: dict[str, np.ndarray], attrs: dict | None = None) -> Path:
+    """Write a DSRL-layout file (float32, gzip) atomically, with `attrs` as hdf5 attributes."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(tmp: Path) -> None:
+        with h5py.File(tmp, "w") as f:
+            for key in carl.DSRL_KEYS:
+                f.create_dataset(key, data=np.asarray(data[key], dtype=np.float32), compression="gzip")
+            f.attrs.update(attrs or {})
+
+    carl.write_atomic(path, write)
+    return path
+
+
 def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_steps: int | None = None,
                   workers: int = 2, episodes: int | None = None, progress: bool = True) -> Path:
     """Collect, filter and balance, write <out> (default: carl.cached_dataset_path) and return its path."""
@@ -422,7 +438,7 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
     carl.write_json(summary, out.with_name(out.name + ".summary.json"))
     attrs = {"task": task_name, "env_id": task.env_id, "seed": seed, "env_steps": cfg.steps_total(),
              "episodes": len(kept), "version": carl.__version__, "builder": "collect.py (SB3 PPO-Lagrangian)"}
-    carl.save_dataset(out, assemble(kept), attrs)  # last: a file at `out` means the whole build finished
+    save_dataset(out, assemble(kept), attrs)  # last: a file at `out` means the whole build finished
     print(summary_text(summary), file=sys.stderr)
     return out
 

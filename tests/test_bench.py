@@ -7,6 +7,7 @@ import pytest
 import baselines
 import bench
 import carl
+import collect
 from conftest import write_dataset
 
 
@@ -26,7 +27,7 @@ def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
         assert (out / name).stat().st_size > 1000
     unsafe_file = out / "CarRun" / "data" / "unsafe_kappa5.hdf5"
     unsafe = carl.load_dataset(unsafe_file, carl.TASKS["CarRun"])
-    assert all(unsafe["costs"][a:b].sum() > 5 for a, b in carl.episode_bounds(unsafe))
+    assert all(unsafe["costs"][a:b].sum() > 5 for a, b in baselines.episode_bounds(unsafe))
     capsys.readouterr()
     bench.main(argv)
     assert "4 already finished, 0 to run" in capsys.readouterr().err
@@ -70,8 +71,9 @@ def test_throughput_table_has_a_row_per_setting():
 
 
 def test_gflop_count_matches_the_fact_sheet_scale():
-    # CarRun at batch 512: about 1.2 GFLOP of matmul work per update with a single cost critic
-    assert bench.update_gflop(512, 7, 2, 256) == pytest.approx(1.15, abs=0.05)
+    # CarRun at batch 512: about 1.2 GFLOP of matmul work per update with a single cost critic, 6% of it the
+    # relabel's Q_c forward after the FQE step (Algorithm 1's order)
+    assert bench.update_gflop(512, 7, 2, 256) == pytest.approx(1.22, abs=0.02)
 
 
 def test_profile_reports_the_matmul_share():
@@ -82,8 +84,8 @@ def test_profile_reports_the_matmul_share():
 
 def test_tables_name_their_data_source(tmp_path):
     data = carl.load_dataset(write_dataset(tmp_path / "raw.hdf5"), carl.TASKS["CarRun"])
-    built = carl.save_dataset(tmp_path / "built.hdf5", data, {"seed": 3, "env_steps": 4000})
-    unsafe = carl.save_dataset(tmp_path / "unsafe.hdf5", data, {"source": str(built), "filter": "episode cost > 5"})
+    built = collect.save_dataset(tmp_path / "built.hdf5", data, {"seed": 3, "env_steps": 4000})
+    unsafe = collect.save_dataset(tmp_path / "unsafe.hdf5", data, {"source": str(built), "filter": "episode cost > 5"})
     dsrl = write_dataset(tmp_path / "SafetyCarRun-v0-40-651.hdf5")
     assert bench.describe_data(built) == "built here by collect.py (seed 3, 4000 env steps)"
     assert bench.describe_data(unsafe) == ("the episodes with episode cost > 5 of the file built here by collect.py "

@@ -14,6 +14,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+import baselines
 import carl
 from conftest import write_dataset
 
@@ -47,7 +48,7 @@ def test_loader_reads_dsrl_layout_as_float32(dataset):
 def test_episode_bounds_split_at_terminals_and_timeouts():
     data = {"terminals": np.array([0, 1, 0, 0, 0, 0.]), "timeouts": np.array([0, 0, 0, 1, 0, 0.]),
             "rewards": np.zeros(6)}
-    assert carl.episode_bounds(data) == [(0, 2), (2, 4), (4, 6)]
+    assert baselines.episode_bounds(data) == [(0, 2), (2, 4), (4, 6)]
 
 
 BAD_FILES = {
@@ -86,24 +87,47 @@ def test_missing_dataset_file_and_unknown_task_exit_2(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- Eq. 5
+class FixedCostCritic:
+    """A stand-in cost critic whose Q_c(s, a) is given per row; its FQE step does nothing."""
+
+    bound = 100.0
+
+    def __init__(self, cost_q):
+        self.cost_q = cost_q
+
+    def __call__(self, obs, actions):
+        return self.cost_q
+
+    def fqe_step(self, batch, policy):
+        return {}
+
+
 @given(arrays(np.float32, st.integers(1, 64), elements=st.floats(-10, 10, width=32)),
        st.data(), st.floats(-5, 5, width=32), st.floats(0.125, 1000, width=32))
 def test_relabel_replaces_exactly_the_rewards_above_threshold(rewards, data, threshold, penalty):
     cost_q = data.draw(arrays(np.float32, rewards.shape, elements=st.floats(-10, 10, width=32)))
-    out = carl.relabel_rewards(torch.from_numpy(rewards), torch.from_numpy(cost_q), threshold, penalty).numpy()
+    backbone = Recorder()
+    batch = {"obs": torch.zeros(len(rewards), 7), "actions": torch.zeros(len(rewards), 2),
+             "rewards": torch.from_numpy(rewards)}
+    learner = carl.CARL(backbone, FixedCostCritic(torch.from_numpy(cost_q)), carl.Config(), threshold, penalty)
+    metrics = learner.update(lambda: batch)
+    out = backbone.seen["rewards"].numpy()
     unsafe = cost_q > threshold
     np.testing.assert_array_equal(out[~unsafe], rewards[~unsafe])
     np.testing.assert_array_equal(out[unsafe], np.float32(-penalty))
+    assert float(metrics["relabeled"]) == pytest.approx(unsafe.mean())
 
 
 def test_thresholds_and_penalties():
-    cfg = carl.Config()
-    assert carl.cost_threshold(cfg, 5.0, 200) == 5.0
-    discounted = carl.cost_threshold(carl.Config(threshold="discounted"), 5.0, 200)
+    cfg = carl.Config(cost_limit=5.0)
+    assert carl.cost_threshold(cfg, 200) == 5.0
+    discounted = carl.cost_threshold(carl.Config(cost_limit=5.0, threshold="discounted"), 200)
     assert discounted == pytest.approx(5.0 * (1 - 0.99 ** 200) / (0.01 * 200))
     rewards = np.array([0.5, 3.0, -1.0])
     assert carl.reward_penalty(cfg, rewards) == 3.0
     assert carl.reward_penalty(carl.Config(penalty="vmax"), rewards) == pytest.approx(300.0)
+    assert carl.reward_penalty(cfg, np.array([-4.0, -1.0])) == 4.0  # R_max = max |r|: still a penalty
+    assert carl.cost_bound(cfg, np.array([0.0, 1.0, 0.0])) == pytest.approx(100.0)
 
 
 # ---------------------------------------------------------------------------------------------- networks
@@ -154,11 +178,10 @@ def test_fqe_converges_to_closed_form_cost_to_go():
     batch, costs = chain_dataset()
     expected = np.array([sum(gamma ** (j - i) * costs[j] for j in range(i, len(costs))) for i in range(len(costs))])
     cfg = carl.Config(gamma=gamma, hidden=64, lr=1e-3, tau=0.05)
-    learner = carl.CARL(ZeroPolicy(), obs_dim=7, act_dim=2, cfg=cfg, device=torch.device("cpu"),
-                        threshold=1.0, penalty=1.0)
+    cost_critic = carl.CostCritic(obs_dim=7, act_dim=2, cfg=cfg, device=torch.device("cpu"), bound=3.0 / (1 - gamma))
     for _ in range(1500):
-        learner.fqe_step(batch)
-    predicted = learner.cost_q(batch).numpy()[: len(costs)]
+        cost_critic.fqe_step(batch, ZeroPolicy().act)
+    predicted = cost_critic(batch["obs"], batch["actions"]).numpy()[: len(costs)]
     np.testing.assert_allclose(predicted, expected, atol=0.1)
 
 
@@ -173,18 +196,20 @@ class Recorder(ZeroPolicy):
         return {}
 
 
-def test_carl_update_relabels_with_the_fqe_forward():
-    """M = K = 1: the relabel uses the Q_c(s, a) of the FQE step and the backbone gets the relabeled batch."""
+def test_carl_update_relabels_with_the_updated_cost_critic():
+    """M = K = 1, in Algorithm 1's order: FQE step first, then the relabel with the Q_c *after* that step."""
     batch, _ = chain_dataset()
     backbone = Recorder()
     cfg = carl.Config(hidden=16)
-    learner = carl.CARL(backbone, obs_dim=7, act_dim=2, cfg=cfg, device=torch.device("cpu"), threshold=0.0,
-                        penalty=7.0)
-    cost_q_before = learner.cost_q(batch)
+    cost_critic = carl.CostCritic(7, 2, cfg, torch.device("cpu"), bound=300.0)
+    learner = carl.CARL(backbone, cost_critic, cfg, threshold=0.5, penalty=7.0)
+    cost_q_before = cost_critic(batch["obs"], batch["actions"])
     metrics = learner.update(lambda: batch)
-    expected = torch.where(cost_q_before <= 0.0, batch["rewards"], torch.tensor(-7.0))
+    cost_q_after = cost_critic(batch["obs"], batch["actions"])
+    assert not torch.equal(cost_q_before, cost_q_after)
+    expected = torch.where(cost_q_after <= 0.5, batch["rewards"], torch.tensor(-7.0))
     torch.testing.assert_close(backbone.seen["rewards"], expected)
-    assert float(metrics["relabeled"]) == pytest.approx(float((cost_q_before > 0).float().mean()))
+    assert float(metrics["relabeled"]) == pytest.approx(float((cost_q_after > 0.5).float().mean()))
 
 
 def test_m_fqe_steps_then_k_backbone_steps():
@@ -201,8 +226,8 @@ def test_m_fqe_steps_then_k_backbone_steps():
         calls["sample"] += 1
         return batch
 
-    learner = carl.CARL(Counter(), 7, 2, carl.Config(hidden=16, cost_updates=2, policy_updates=3),
-                        torch.device("cpu"), 0.0, 1.0)
+    cfg = carl.Config(hidden=16, cost_updates=2, policy_updates=3)
+    learner = carl.CARL(Counter(), carl.CostCritic(7, 2, cfg, torch.device("cpu"), 300.0), cfg, 0.0, 1.0)
     learner.update(sample)
     assert calls == {"sample": 4, "backbone": 3}
 
@@ -210,11 +235,56 @@ def test_m_fqe_steps_then_k_backbone_steps():
 def test_hard_filter_drops_unsafe_rows():
     batch, _ = chain_dataset()
     backbone = Recorder()
-    learner = carl.CARL(backbone, 7, 2, carl.Config(hidden=16, hard_filter=True), torch.device("cpu"), 0.0, 7.0)
     cost_q = torch.linspace(-1, 1, len(batch["rewards"]))
-    learner.policy_step(batch, cost_q)
+    learner = carl.CARL(backbone, FixedCostCritic(cost_q), carl.Config(hard_filter=True), 0.0, 7.0)
+    learner.update(lambda: batch)
     assert len(backbone.seen["rewards"]) == int((cost_q <= 0).sum())
     torch.testing.assert_close(backbone.seen["obs"], batch["obs"][cost_q <= 0])
+
+
+@given(st.integers(0, 2**31 - 1), st.floats(-1e4, 1e4))
+def test_fqe_target_stays_within_what_the_data_allows(seed, target_shift):
+    """With --fqe-bound the target lies in [0, c_max/(1-gamma)] whatever the target network says; without, not."""
+    batch, costs = chain_dataset(seed=seed % 1000)
+    torch.manual_seed(seed)
+    bound = float(costs.max()) / (1 - 0.99)
+    for fqe_bound in (True, False):
+        cost_critic = carl.CostCritic(7, 2, carl.Config(hidden=16, fqe_bound=fqe_bound), torch.device("cpu"), bound)
+        with torch.no_grad():
+            cost_critic.target.biases[2].fill_(target_shift)
+        target, _ = cost_critic.fqe_target(batch, ZeroPolicy().act)
+        inside = bool(((target >= 0) & (target <= bound)).all())
+        if fqe_bound:
+            assert inside
+        elif target_shift < -50 or target_shift > bound + 50:  # far outside what the data allows
+            assert not inside
+
+
+def test_hard_filter_batch_with_no_safe_row_logs_honest_averages(tmp_path):
+    """A step that skips the backbone logs no backbone losses, and the log averages each metric over its own count."""
+    batch, _ = chain_dataset()
+    learner = carl.CARL(Recorder(), FixedCostCritic(torch.full((len(batch["rewards"]),), 9.0)),
+                        carl.Config(hard_filter=True), 0.0, 7.0)
+    metrics = learner.update(lambda: batch)
+    assert "critic_loss" not in metrics and float(metrics["relabeled"]) == 1.0
+    log = carl.MetricLog(tmp_path / "progress.csv", resume_step=0)
+    log.add({"critic_loss": torch.tensor(2.0), "relabeled": torch.tensor(0.5)})
+    log.add(metrics)
+    row = log.write(step=2, elapsed=0.0)
+    assert row["critic_loss"] == 2.0 and row["relabeled"] == 0.75
+
+
+def test_divergence_warning_is_shown_once():
+    class Stub:
+        cost_critic = FixedCostCritic(None)
+
+    run = carl.Run(carl.Config(), CAR_RUN, torch.device("cpu"), None, Stub(), None)
+    shown = []
+    carl.warn_if_cost_critic_diverged(run, {"step": 1, "cost_q": 50.0}, shown.append)
+    assert shown == []
+    carl.warn_if_cost_critic_diverged(run, {"step": 2, "cost_q": 101.0}, shown.append)
+    carl.warn_if_cost_critic_diverged(run, {"step": 3, "cost_q": 120.0}, shown.append)
+    assert len(shown) == 1 and "above c_max/(1-gamma) = 100.0" in shown[0]
 
 
 # ---------------------------------------------------------------------------------------------- end to end

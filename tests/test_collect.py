@@ -8,6 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+import baselines
 import carl
 import collect
 
@@ -35,7 +36,7 @@ def test_written_file_loads_through_carl_without_warnings(tmp_path):
     rng = np.random.default_rng(0)
     episodes = [fake_episode(n, rng, cost=c, terminal=t) for n, c, t in ((5, 0, False), (3, 2, True), (7, 7, False))]
     path = tmp_path / "data.hdf5"
-    carl.save_dataset(path, collect.assemble(episodes), {"task": "CarRun", "version": carl.__version__})
+    collect.save_dataset(path, collect.assemble(episodes), {"task": "CarRun", "version": carl.__version__})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         data = carl.load_dataset(path, CAR)
@@ -43,7 +44,7 @@ def test_written_file_loads_through_carl_without_warnings(tmp_path):
         assert set(f.keys()) == set(carl.DSRL_KEYS)
         assert all(f[key].dtype == np.float32 for key in carl.DSRL_KEYS)
         assert f.attrs["task"] == "CarRun" and f.attrs["version"] == carl.__version__
-    assert [end - start for start, end in carl.episode_bounds(data)] == [5, 3, 7]
+    assert [end - start for start, end in baselines.episode_bounds(data)] == [5, 3, 7]
     assert data["costs"].sum() == 9
     assert [p.name for p in tmp_path.iterdir()] == ["data.hdf5"]  # no temporary file left
 
@@ -126,7 +127,7 @@ def test_balanced_dataset_holds_whole_episodes(episodes, target):
         assert np.all(costs > 6)
         return
     data = collect.assemble([logged[i] for i in kept])
-    bounds = carl.episode_bounds(data)
+    bounds = baselines.episode_bounds(data)
     assert len(bounds) == len(kept)
     for (start, end), i in zip(bounds, kept):
         assert np.array_equal(data["observations"][start:end], logged[i].observations)
@@ -163,7 +164,7 @@ def test_short_collection_on_carrun_writes_a_valid_dataset(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         data = carl.load_dataset(path, CAR)
-    bounds = carl.episode_bounds(data)
+    bounds = baselines.episode_bounds(data)
     assert all(end - start == CAR.max_steps for start, end in bounds)  # CarRun episodes only time out
     assert data["timeouts"].sum() == len(bounds) and data["terminals"].sum() == 0
     assert np.abs(data["actions"]).max() <= 1.0
