@@ -816,12 +816,12 @@ class OneLineErrorParser(argparse.ArgumentParser):
     """Bad arguments give one line on stderr (no usage dump) and exit status 2."""
 
     def error(self, message: str) -> None:
-        fail(f"{message} (see --help)")
+        fail(f"{message} (see --help)", self.prog)
 
 
-def fail(message: str) -> None:
-    """One line on stderr, named after the running script, and exit status 2."""
-    print(f"{Path(sys.argv[0]).name or 'carl.py'}: error: {message}", file=sys.stderr)
+def fail(message: str, prog: str | None = None) -> None:
+    """One line on stderr, named after the program (default: the running script), and exit status 2."""
+    print(f"{prog or Path(sys.argv[0]).name or 'carl.py'}: error: {message}", file=sys.stderr)
     raise SystemExit(2)
 
 

@@ -1,10 +1,12 @@
 """Exact finite-CMDP testbed for CARL: Theorem 1 (Eq. 2 vs Eq. 3) and the §5.1 oscillation.
 
-Modules: cmdp (container, generator, hypothesis strategies), evaluation (exact evaluation,
-Q-functions, policy iteration, enumeration), theorem (problems 2 and 3, both directions of
-Theorem 1, CLI), oscillation (evaluate-relabel-solve iteration, cycle detection, CLI), search
-(hypothesis searches for minimal counterexamples, CLI), cli (shared command-line plumbing).
-See tabular/README.md for the results.
+Modules: cmdp (container, numpy generator), evaluation (exact evaluation, Q-functions, policy
+iteration, enumeration), relabel (R_max, the penalty and the Eq. 3 / Eq. 5 relabel), theorem
+(problems 2 and 3, both directions of Theorem 1, CLI), oscillation (evaluate-relabel-solve
+iteration, cycle detection, CLI), search (hypothesis searches for minimal counterexamples, CLI),
+strategies (hypothesis strategies, for tests and search only), cli (shared command-line plumbing).
+Only search and strategies import hypothesis. Names follow carl.py: cost_limit (κ), cost_updates
+(M), policy_updates (K). See tabular/README.md for the results.
 """
 import os
 

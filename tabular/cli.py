@@ -1,5 +1,6 @@
-"""Shared command-line plumbing for ``python -m tabular.theorem`` and ``python -m tabular.oscillation``:
-argument types, one-line errors, a progress bar, the final JSON line and PNG saving."""
+"""Shared command-line plumbing for the ``python -m tabular.*`` CLIs: argument types, one-line
+errors (carl.py's OneLineErrorParser, the project's one), a progress bar, the final JSON line and
+PNG saving."""
 from __future__ import annotations
 
 import argparse
@@ -8,13 +9,7 @@ import sys
 
 import numpy as np
 
-
-class OneLineErrorParser(argparse.ArgumentParser):
-    """argparse parser whose errors are a single line on stderr, exit status 2."""
-
-    def error(self, message):
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
+from carl import OneLineErrorParser
 
 
 def bounded_int(low: int, high: int | None = None):

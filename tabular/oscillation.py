@@ -3,8 +3,9 @@
 One outer iteration maps pi_t to pi_{t+1}:
   1. cost evaluation: Q_c <- (T_c^{pi_t})^M Q_c, M Bellman sweeps warm-started from the previous
      estimate (M=None: the exact Q_c^{pi_t});
-  2. relabel (Eq. 3: r_t(s, a) = r(s, a) if Q_c(s, a) <= kappa else -penalty) or filter (forbid
-     actions with Q_c(s, a) > kappa; where every action is forbidden, keep the cheapest ones);
+  2. relabel (Eq. 3: r_t(s, a) = r(s, a) if Q_c(s, a) <= cost_limit else -penalty) or filter
+     (forbid actions with Q_c(s, a) > cost_limit; where every action is forbidden, keep the
+     cheapest ones);
   3. policy improvement on the resulting MDP: K policy-iteration steps from pi_t (K=None: an
      exact solve, i.e. policy iteration warm-started at pi_t and run to convergence), or, for
      the 'one-state' variant, a change of pi_t at the single state of largest advantage.
@@ -24,7 +25,8 @@ from tabular import cli
 from tabular.cmdp import CMDP, random_cmdp
 from tabular.evaluation import (TOL, cost_q_of_policies, first_allowed, greedy, policy_index,
                                 policy_iteration, q_from_values, q_of_policy)
-from tabular.theorem import brute_force, penalty_size, problem2_solutions
+from tabular.relabel import relabeled_reward, within_cost_limit
+from tabular.theorem import brute_force, problem2_solutions
 
 MAX_ITERATIONS = 1000
 MAX_PERIOD = 64          # longest period searched for when the state is continuous (finite M)
@@ -33,13 +35,14 @@ STATE_EPS = 1e-10        # two continuous states (pi, Q_c) are "equal" when Q_c 
 
 @dataclass(frozen=True)
 class Variant:
-    """One point of the M, K grid; M (cost_sweeps) or K (improvement_steps) None means exact."""
+    """One point of the M, K grid (named as in carl.py); M (cost_updates) or K (policy_updates)
+    None means exact."""
 
     name: str
     mode: str = "relabel"           # "relabel" (Eq. 3) or "filter" (action filter)
     penalty: str = "R_max"
-    cost_sweeps: int | None = None
-    improvement_steps: int | None = None
+    cost_updates: int | None = None     # M: Bellman sweeps of the cost evaluation per iteration
+    policy_updates: int | None = None   # K: policy-iteration steps per iteration
     one_state: bool = False
 
 
@@ -47,35 +50,31 @@ VARIANTS = (
     Variant("full relabel R_max"),
     Variant("full relabel V_max", penalty="V_max"),
     Variant("full filter", mode="filter"),
-    Variant("K=1 relabel R_max", improvement_steps=1),
-    Variant("K=1 filter", mode="filter", improvement_steps=1),
-    Variant("one-state relabel R_max", improvement_steps=1, one_state=True),
-    Variant("M=1 full relabel R_max", cost_sweeps=1),
-    Variant("M=1 K=1 relabel R_max", cost_sweeps=1, improvement_steps=1),
-    Variant("M=10 K=1 relabel R_max", cost_sweeps=10, improvement_steps=1),
+    Variant("K=1 relabel R_max", policy_updates=1),
+    Variant("K=1 filter", mode="filter", policy_updates=1),
+    Variant("one-state relabel R_max", policy_updates=1, one_state=True),
+    Variant("M=1 full relabel R_max", cost_updates=1),
+    Variant("M=1 K=1 relabel R_max", cost_updates=1, policy_updates=1),
+    Variant("M=10 K=1 relabel R_max", cost_updates=10, policy_updates=1),
 )
 VARIANTS_BY_NAME = {variant.name: variant for variant in VARIANTS}
 
 
-def cost_estimate(cmdp: CMDP, policy: np.ndarray, previous: np.ndarray, sweeps: int | None) -> np.ndarray:
-    """Q_c for policy: exact (sweeps=None) or `sweeps` Bellman backups from `previous` (M of §5.1)."""
-    if sweeps is None:
+def cost_estimate(cmdp: CMDP, policy: np.ndarray, previous: np.ndarray,
+                  cost_updates: int | None) -> np.ndarray:
+    """Q_c for policy: exact (cost_updates=None) or M = cost_updates Bellman backups from `previous`."""
+    if cost_updates is None:
         return cost_q_of_policies(cmdp.P, cmdp.c, cmdp.gamma, policy)[0]
     q_cost = previous
-    for _ in range(sweeps):
+    for _ in range(cost_updates):
         next_values = q_cost[np.arange(cmdp.n_states), policy]
         q_cost = q_from_values(cmdp.P, cmdp.gamma, cmdp.c, next_values[None])[0]
     return q_cost
 
 
-def relabeled_reward(cmdp: CMDP, q_cost: np.ndarray, penalty: str, tol: float = TOL) -> np.ndarray:
-    """Eq. 3 on every (s, a): r(s, a) if Q_c(s, a) <= kappa, else -penalty."""
-    return np.where(q_cost <= cmdp.kappa + tol, cmdp.r, -penalty_size(cmdp, penalty))
-
-
 def allowed_actions(cmdp: CMDP, q_cost: np.ndarray, tol: float = TOL) -> np.ndarray:
-    """The action filter: Q_c(s, a) <= kappa; a state with no such action keeps its cheapest ones."""
-    allowed = q_cost <= cmdp.kappa + tol
+    """The action filter: Q_c(s, a) <= cost_limit; a state with no such action keeps its cheapest ones."""
+    allowed = within_cost_limit(q_cost, cmdp.cost_limit, tol)
     cheapest = q_cost <= q_cost.min(axis=1, keepdims=True) + tol
     return np.where(allowed.any(axis=1, keepdims=True), allowed, cheapest)
 
@@ -93,9 +92,10 @@ def improve_one_state(cmdp: CMDP, reward: np.ndarray, policy: np.ndarray, allowe
     return improved
 
 
-def step(cmdp: CMDP, variant: Variant, policy: np.ndarray, q_cost: np.ndarray, tol: float = TOL):
+def evaluate_relabel_improve(cmdp: CMDP, variant: Variant, policy: np.ndarray, q_cost: np.ndarray,
+                             tol: float = TOL):
     """One outer iteration of §5.1: (pi_t, Q_c estimate) -> (pi_{t+1}, new Q_c estimate)."""
-    q_cost = cost_estimate(cmdp, policy, q_cost, variant.cost_sweeps)
+    q_cost = cost_estimate(cmdp, policy, q_cost, variant.cost_updates)
     if variant.mode == "filter":
         reward, allowed = cmdp.r, allowed_actions(cmdp, q_cost, tol)
     else:
@@ -104,7 +104,7 @@ def step(cmdp: CMDP, variant: Variant, policy: np.ndarray, q_cost: np.ndarray, t
         mask = np.ones(cmdp.r.shape, bool) if allowed is None else allowed
         return improve_one_state(cmdp, reward, policy, mask, tol), q_cost
     improved = policy_iteration(cmdp.P, reward, cmdp.gamma, start=policy, allowed=allowed,
-                                max_steps=variant.improvement_steps, tol=tol)
+                                max_steps=variant.policy_updates, tol=tol)
     return improved, q_cost
 
 
@@ -121,7 +121,7 @@ def start_policy(cmdp: CMDP) -> np.ndarray:
     return policy_iteration(cmdp.P, cmdp.r, cmdp.gamma, canonical=True)
 
 
-def _found(cycle_policies: list, iterations: int) -> IterationResult:
+def _result_from_cycle(cycle_policies: list, iterations: int) -> IterationResult:
     cycle = tuple(tuple(int(a) for a in policy) for policy in cycle_policies)
     period = len(cycle)
     return IterationResult("fixed" if period == 1 else "cycle", period, cycle, iterations)
@@ -138,13 +138,13 @@ def run_iteration(cmdp: CMDP, variant: Variant, start=None, max_iterations: int 
     q_history = np.full((max_iterations + 1,) + cmdp.r.shape, np.inf)
     visits = {policy.tobytes(): [0]}
     for t in range(1, max_iterations + 1):
-        policy, q_cost = step(cmdp, variant, policy, q_cost, tol)
+        policy, q_cost = evaluate_relabel_improve(cmdp, variant, policy, q_cost, tol)
         policies.append(policy)
         q_history[t] = q_cost
         earlier = visits.setdefault(policy.tobytes(), [])
-        repeat = _repeated_state(q_history, earlier, t, exact=variant.cost_sweeps is None)
+        repeat = _repeated_state(q_history, earlier, t, exact=variant.cost_updates is None)
         if repeat is not None:
-            return _found(policies[repeat:t], t)
+            return _result_from_cycle(policies[repeat:t], t)
         earlier.append(t)
     return IterationResult("undecided", 0, (), max_iterations)
 
@@ -285,11 +285,12 @@ def parse_args(argv=None):
 
 def variants_help() -> str:
     describe = lambda x, exact: exact if x is None else str(x)
-    lines = ["variants (M = cost-evaluation sweeps, K = policy-improvement steps per iteration):"]
+    lines = ["variants (per iteration, M = cost_updates cost-evaluation sweeps and K = policy_updates "
+             "policy-improvement steps):"]
     for v in VARIANTS:
-        improvement = "one state" if v.one_state else describe(v.improvement_steps, "solve")
+        improvement = "one state" if v.one_state else describe(v.policy_updates, "solve")
         target = "filter" if v.mode == "filter" else f"relabel -{v.penalty}"
-        lines.append(f"  {v.name:25} M={describe(v.cost_sweeps, 'exact'):5} K={improvement:9} {target}")
+        lines.append(f"  {v.name:25} M={describe(v.cost_updates, 'exact'):5} K={improvement:9} {target}")
     return "\n".join(lines)
 
 

@@ -7,7 +7,6 @@ tests/test_tabular_oscillation.py were produced this way).
 """
 from __future__ import annotations
 
-import argparse
 from dataclasses import dataclass
 from typing import Callable
 
@@ -15,10 +14,13 @@ import numpy as np
 from hypothesis import HealthCheck, find, settings
 from hypothesis.errors import NoSuchExample
 
-from tabular.cmdp import CMDP, cmdps
+from tabular.cli import OneLineErrorParser, bounded_int
+from tabular.cmdp import CMDP
 from tabular.evaluation import cost_q_of_policies, policy_iteration, q_of_policy
-from tabular.oscillation import VARIANTS_BY_NAME, Variant, relabeled_reward, run_iteration
-from tabular.theorem import backward_failure_is_strict, check_theorem, format_counterexample, reward_bound
+from tabular.oscillation import VARIANTS_BY_NAME, Variant, run_iteration
+from tabular.relabel import max_abs_reward, relabeled_reward
+from tabular.strategies import cmdps
+from tabular.theorem import backward_failure_is_strict, check_theorem, format_counterexample
 
 
 def search_settings(max_examples: int) -> settings:
@@ -46,7 +48,7 @@ def backward_fails(penalty: str, strict: bool = False, zero_reward: bool = False
     """(3) => (2) fails with a non-zero reward (or, zero_reward=True, with r = 0 and penalty 0);
     strict: the offending (3)-solution beats the (2)-optimum somewhere (not a mere tie)."""
     def condition(cmdp: CMDP) -> bool:
-        if (reward_bound(cmdp) == 0) != zero_reward:
+        if (max_abs_reward(cmdp) == 0) != zero_reward:
             return False
         if check_theorem(cmdp, penalty).backward_holds:
             return False
@@ -113,16 +115,16 @@ def minimal_example(search: Search, max_examples: int = 3000, max_actions: int =
 def as_literal(cmdp: CMDP) -> str:
     """make_cmdp(...) arguments that rebuild the example (floats printed exactly)."""
     return (f"P={cmdp.P.tolist()},\nr={cmdp.r.tolist()},\nc={cmdp.c.tolist()},\n"
-            f"gamma={cmdp.gamma!r}, kappa={cmdp.kappa!r}")
+            f"gamma={cmdp.gamma!r}, cost_limit={cmdp.cost_limit!r}")
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(
+    parser = OneLineErrorParser(
         prog="python -m tabular.search",
         description="Find and shrink (hypothesis, derandomized) minimal counterexamples to each "
                     "failing direction of Theorem 1 and a tie-free cycle of the §5.1 iteration.")
     parser.add_argument("--only", choices=list(SEARCHES_BY_NAME), help="run a single search")
-    parser.add_argument("--max-examples", type=int, default=3000, help="hypothesis examples per state count")
+    parser.add_argument("--max-examples", type=bounded_int(1), default=3000, help="hypothesis examples per state count")
     args = parser.parse_args(argv)
     for search in [SEARCHES_BY_NAME[args.only]] if args.only else SEARCHES:
         print(f"===== {search.name}: {search.description}")

@@ -1,9 +1,9 @@
 """Problems (2) and (3) of the paper solved by brute force, and the two directions of Theorem 1.
 
 Problem (2), Eq. 2: maximise V_r^pi in the point-wise order over deterministic policies that are
-point-wise safe, Q_c^pi(s, pi(s)) = V_c^pi(s) <= kappa for every state s.
+point-wise safe, Q_c^pi(s, pi(s)) = V_c^pi(s) <= cost_limit (κ) for every state s.
 Problem (3), Eq. 3: maximise V^pi_{r_pi} in the point-wise order, where every policy is evaluated
-with its OWN relabeled reward r_pi(s, a) = r(s, a) if Q_c^pi(s, a) <= kappa else -penalty.
+with its OWN relabeled reward r_pi(s, a) = r(s, a) if Q_c^pi(s, a) <= cost_limit else -penalty.
 Theorem 1 claims: if (2) has a solution, pi* solves (2) iff pi* solves (3). A "solution" is a
 maximum of the point-wise order (V(s) >= V'(s) for all s and all competitors), which may not exist.
 
@@ -19,23 +19,9 @@ import numpy as np
 from tabular import cli
 from tabular.cmdp import CMDP, random_cmdp, random_rewards
 from tabular.evaluation import TOL, all_policies, bellman_matrices, policy_rows, solve
+from tabular.relabel import PENALTIES, max_abs_reward, penalty_size, relabel, within_cost_limit
 
-PENALTIES = ("R_max", "V_max")
 CASES = tuple(f"{penalty}/{sign}" for penalty in PENALTIES for sign in ("nonneg", "mixed"))
-
-
-def reward_bound(cmdp: CMDP):
-    """R_max = max |r(s, a)| (the largest reward when r >= 0)."""
-    return np.abs(cmdp.r).max()
-
-
-def penalty_size(cmdp: CMDP, penalty: str):
-    """The relabeling penalty of Eq. 3: R_max (experiments) or V_max = R_max / (1 - gamma) (ablation)."""
-    if penalty == "R_max":
-        return reward_bound(cmdp)
-    if penalty == "V_max":
-        return reward_bound(cmdp) / (1 - cmdp.gamma)
-    raise ValueError(f"unknown penalty {penalty!r}; expected one of {PENALTIES}")
 
 
 @dataclass(frozen=True)
@@ -45,7 +31,7 @@ class PolicyTable:
     policies: np.ndarray          # (n, S) actions
     reward_values: np.ndarray     # V_r^pi
     cost_values: np.ndarray       # V_c^pi(s) = Q_c^pi(s, pi(s))
-    safe_states: np.ndarray       # V_c^pi(s) <= kappa (+ tol), the point-wise constraint of Eq. 2
+    safe_states: np.ndarray       # V_c^pi(s) <= cost_limit (+ tol), the point-wise constraint of Eq. 2
     relabeled_values: dict        # penalty name -> V^pi_{r_pi} (Eq. 3, each pi with its own r_pi)
 
     @property
@@ -61,9 +47,11 @@ def brute_force(cmdp: CMDP, tol: float = TOL) -> PolicyTable:
     rewards, costs = policy_rows(cmdp.r, policies), policy_rows(cmdp.c, policies)
     values = solve(matrices, np.stack([rewards, costs], axis=-1))
     reward_values, cost_values = values[..., 0], values[..., 1]
-    safe_states = cost_values <= cmdp.kappa + tol
+    safe_states = within_cost_limit(cost_values, cmdp.cost_limit, tol)
+    # r_pi(s, pi(s)) of Eq. 3: pi's own Q_c at its own action is V_c^pi(s)
     relabeled_rewards = np.stack(
-        [np.where(safe_states, rewards, -penalty_size(cmdp, name)) for name in PENALTIES], axis=-1)
+        [relabel(rewards, cost_values, cmdp.cost_limit, penalty_size(cmdp, name), tol) for name in PENALTIES],
+        axis=-1)
     relabeled = solve(matrices, relabeled_rewards)
     return PolicyTable(policies, reward_values, cost_values, safe_states,
                        {name: relabeled[..., k] for k, name in enumerate(PENALTIES)})
@@ -162,7 +150,7 @@ def _fmt_vector(values) -> str:
 
 
 def describe_cmdp(cmdp: CMDP) -> list[str]:
-    lines = [f"S={cmdp.n_states} A={cmdp.n_actions} gamma={_fmt(cmdp.gamma)} kappa={_fmt(cmdp.kappa)}"]
+    lines = [f"S={cmdp.n_states} A={cmdp.n_actions} gamma={_fmt(cmdp.gamma)} cost_limit={_fmt(cmdp.cost_limit)}"]
     for s in range(cmdp.n_states):
         for a in range(cmdp.n_actions):
             successors = ", ".join(f"s{t}:{_fmt(p)}" for t, p in enumerate(cmdp.P[s, a]) if p != 0)
@@ -171,7 +159,7 @@ def describe_cmdp(cmdp: CMDP) -> list[str]:
 
 
 def format_counterexample(cmdp: CMDP, penalty: str, tol: float = TOL, max_rows: int = 32) -> str:
-    """P, r, c, gamma, kappa, every policy's values and the verdict on both directions."""
+    """P, r, c, gamma, cost_limit, every policy's values and the verdict on both directions."""
     table = brute_force(cmdp, tol)
     check = check_theorem(cmdp, penalty, tol, table)
     solves2, solves3 = problem2_solutions(table, tol), problem3_solutions(table, penalty, tol)
@@ -202,7 +190,7 @@ def empty_case_counts() -> dict:
 
 
 def add_check(counts: dict, check: TheoremCheck, cmdp: CMDP, penalty: str, table: PolicyTable) -> None:
-    P = check.penalty_condition
+    under_P = check.penalty_condition
     counts["cmdps"] += 1
     counts["safe_policy_exists"] += check.safe_policy_exists
     counts["problem2_solvable"] += check.problem2_solvable
@@ -212,18 +200,18 @@ def add_check(counts: dict, check: TheoremCheck, cmdp: CMDP, penalty: str, table
     counts["forward_failures_3_unsolvable"] += not check.forward_holds and not check.problem3_solvable
     counts["backward_failures"] += not check.backward_holds
     if not check.backward_holds:
-        counts["backward_failures_zero_reward"] += bool(reward_bound(cmdp) == 0)
+        counts["backward_failures_zero_reward"] += bool(max_abs_reward(cmdp) == 0)
         counts["backward_failures_strict"] += backward_failure_is_strict(cmdp, penalty, table=table)
-    counts["penalty_condition"] += P
-    counts["backward_failures_under_P"] += P and not check.backward_holds
-    counts["forward_failures_under_P_with_3_solvable"] += P and check.problem3_solvable and not check.forward_holds
-    counts["optimum2_not_maximal_under_P"] += P and not check.optimum2_maximal_in_3
+    counts["penalty_condition"] += under_P
+    counts["backward_failures_under_P"] += under_P and not check.backward_holds
+    counts["forward_failures_under_P_with_3_solvable"] += under_P and check.problem3_solvable and not check.forward_holds
+    counts["optimum2_not_maximal_under_P"] += under_P and not check.optimum2_maximal_in_3
     counts["unsafe_solution3_under_P_with_safe_policy"] += (
-        P and check.safe_policy_exists and not check.solutions3_safe)
+        under_P and check.safe_policy_exists and not check.solutions3_safe)
 
 
 def trial_cmdps(seed: int, trial: int, max_states: int, max_actions: int) -> dict:
-    """Trial i: one random CMDP, with a reward >= 0 and (same P, c, gamma, kappa) a mixed-sign reward."""
+    """Trial i: one random CMDP, with a reward >= 0 and (same P, c, gamma, cost_limit) a mixed-sign reward."""
     rng = cli.trial_rng(seed, trial)
     base = random_cmdp(rng, max_states, max_actions, "nonneg")
     return {"nonneg": base, "mixed": base.with_reward(random_rewards(rng, base.r.shape, "mixed"))}

@@ -1,13 +1,17 @@
 """Exact primitives of tabular/: generator, strategies, batched evaluation, policy iteration."""
+import subprocess
+import sys
 from fractions import Fraction
 
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from tabular.cmdp import CMDP, cmdps, make_cmdp, random_cmdp
+from tabular.cmdp import CMDP, make_cmdp, random_cmdp
 from tabular.evaluation import (all_policies, cost_q_of_policies, evaluate_policies, greedy, policy_index,
                                 policy_iteration, policy_rows, q_of_policy)
+from tabular.relabel import max_abs_reward, penalty_size, relabel, relabeled_reward
+from tabular.strategies import cmdps
 
 
 def iterative_values(P, gamma, table, policies, sweeps=400):
@@ -64,7 +68,7 @@ def test_policy_iteration_dominates_every_deterministic_policy(cmdp):
 
 def test_policy_iteration_with_one_step_and_allowed_actions():
     cmdp = make_cmdp(P=[[[1, 0], [0, 1]], [[0, 1], [0, 1]]], r=[[0, 0], [1, 2]], c=[[0, 0], [0, 0]],
-                     gamma="1/2", kappa=0)
+                     gamma="1/2", cost_limit=0)
     one_step = policy_iteration(cmdp.P, cmdp.r, cmdp.gamma, start=[0, 0], max_steps=1)
     assert one_step.tolist() == [1, 1]
     allowed = np.array([[True, True], [True, False]])
@@ -85,7 +89,7 @@ def test_random_cmdp_is_valid_and_small(seed):
     cmdp = random_cmdp(np.random.default_rng(seed))
     assert 1 <= cmdp.n_states <= 5 and 1 <= cmdp.n_actions <= 3
     np.testing.assert_allclose(cmdp.P.sum(axis=2), 1)
-    assert np.all(cmdp.c >= 0) and np.all(cmdp.r >= 0) and cmdp.kappa >= 0
+    assert np.all(cmdp.c >= 0) and np.all(cmdp.r >= 0) and cmdp.cost_limit >= 0
 
 
 def test_random_budgets_hit_achievable_cost_values():
@@ -93,8 +97,8 @@ def test_random_budgets_hit_achievable_cost_values():
     for seed in range(40):
         cmdp = random_cmdp(np.random.default_rng(seed))
         q = cost_q_of_policies(cmdp.P, cmdp.c, cmdp.gamma, all_policies(cmdp.n_states, cmdp.n_actions))
-        hits += bool(np.any(np.abs(q - cmdp.kappa) < 1e-12))
-    assert hits >= 20  # boundary ties Q_c^pi(s, a) == kappa are exercised
+        hits += bool(np.any(np.abs(q - cmdp.cost_limit) < 1e-12))
+    assert hits >= 20  # boundary ties Q_c^pi(s, a) == cost_limit are exercised
 
 
 @given(st.data())
@@ -107,6 +111,23 @@ def test_strategy_budgets_and_transitions(data):
 
 def test_cmdp_rejects_bad_input():
     with pytest.raises(ValueError):
-        make_cmdp(P=[[[0.5]]], r=[[0]], c=[[0]], gamma=0.5, kappa=0)
+        make_cmdp(P=[[[0.5]]], r=[[0]], c=[[0]], gamma=0.5, cost_limit=0)
     with pytest.raises(ValueError):
-        make_cmdp(P=[[[1]]], r=[[0]], c=[[0]], gamma=1, kappa=0)
+        make_cmdp(P=[[[1]]], r=[[0]], c=[[0]], gamma=1, cost_limit=0)
+
+
+def test_relabel_keeps_the_reward_within_the_cost_limit_else_minus_the_penalty():
+    """Eq. 3 / Eq. 5 on a table; the boundary Q_c = cost_limit keeps the reward."""
+    cmdp = make_cmdp(P=[[[1], [1], [1]]], r=[[-3, 1, 2]], c=[[0, 0, 0]], gamma="1/2", cost_limit=1)
+    assert max_abs_reward(cmdp) == 3 and penalty_size(cmdp, "V_max") == 6
+    q_cost = np.array([[0.0, 1.0, 1.5]])
+    assert relabeled_reward(cmdp, q_cost, "R_max").tolist() == [[-3, 1, -3]]
+    assert relabeled_reward(cmdp, q_cost, "V_max").tolist() == [[-3, 1, -6]]
+    assert relabel(np.array([5.0]), np.array([2.0]), 2.0, 7.0, tol=0).tolist() == [5.0]
+    with pytest.raises(ValueError):
+        penalty_size(cmdp, "bogus")
+
+
+def test_library_modules_do_not_import_hypothesis():
+    code = "import sys, tabular.theorem, tabular.oscillation; assert 'hypothesis' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)

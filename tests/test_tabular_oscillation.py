@@ -5,36 +5,39 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 
-from tabular.cmdp import cmdps, make_cmdp
+from tabular.cmdp import make_cmdp
 from tabular.evaluation import cost_q_of_policies, policy_index, policy_iteration
-from tabular.oscillation import (VARIANTS, VARIANTS_BY_NAME, allowed_actions, cost_estimate, main,
-                                 relabeled_reward, run_iteration, run_trials, step)
+from tabular.oscillation import (VARIANTS, VARIANTS_BY_NAME, allowed_actions, cost_estimate,
+                                 evaluate_relabel_improve, main, run_iteration, run_trials)
+from tabular.relabel import relabeled_reward
 from tabular.search import SEARCHES_BY_NAME, minimal_example, solve_margin
+from tabular.strategies import cmdps
 from tabular.theorem import brute_force, problem2_solutions
 
-# One state, a0 = (r 0, c 0), a1 = (r 1, c 1), gamma 1/2, kappa 1 (python -m tabular.search).
-# Under a0, Q_c(s0, a1) = 1 <= kappa: a1 looks safe and pays more, so the solve picks a1.
-# Under a1, Q_c(s0, a1) = 2 > kappa and Q_c(s0, a0) = 0 + 1/2 * 2 = 1 <= kappa: back to a0.
-CYCLE = dict(P=[[[1], [1]]], r=[[0, 1]], c=[[0, 1]], gamma="1/2", kappa=1)
+# One state, a0 = (r 0, c 0), a1 = (r 1, c 1), gamma 1/2, cost_limit 1 (python -m tabular.search).
+# Under a0, Q_c(s0, a1) = 1 <= cost_limit: a1 looks safe and pays more, so the solve picks a1.
+# Under a1, Q_c(s0, a1) = 2 > cost_limit, Q_c(s0, a0) = 0 + 1/2 * 2 = 1 <= cost_limit: back to a0.
+CYCLE = dict(P=[[[1], [1]]], r=[[0, 1]], c=[[0, 1]], gamma="1/2", cost_limit=1)
 # A safe fixed point that is worse than the (2)-optimum: under (a1, a0) the costly s1-action a0
 # makes s0's rewarding a0 look unsafe, and s1 is indifferent between a0 and a1 (reward 0 both).
 SUBOPTIMAL_FIXED_POINT = dict(P=[[[0, 1], [1, 0]], [[0, 1], [0, 1]]], r=[[1, 0], [0, 0]],
-                              c=[[2, 0], [1, 0]], gamma="1/2", kappa=2)
-EXACT_VARIANTS = [v for v in VARIANTS if v.cost_sweeps is None]
+                              c=[[2, 0], [1, 0]], gamma="1/2", cost_limit=2)
+EXACT_VARIANTS = [v for v in VARIANTS if v.cost_updates is None]
 
 
 @pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: v.name)
 def test_minimal_cycle_example_cycles_under_every_variant(variant):
     result = run_iteration(make_cmdp(**CYCLE), variant)
     assert result.kind == "cycle"
-    if variant.cost_sweeps is None:
+    if variant.cost_updates is None:
         assert result.period == 2 and set(result.cycle) == {(0,), (1,)}
 
 
 @pytest.mark.parametrize("variant", VARIANTS, ids=lambda v: v.name)
 def test_minimal_cycle_does_not_need_a_boundary_tie(variant):
-    """kappa = 1 makes Q_c = kappa on the cycle; any kappa in [1, 2) cycles, e.g. 3/2, with period 2."""
-    result = run_iteration(make_cmdp(**{**CYCLE, "kappa": "3/2"}), variant)
+    """cost_limit = 1 makes Q_c = cost_limit on the cycle; any cost_limit in [1, 2) cycles, e.g. 3/2,
+    with period 2."""
+    result = run_iteration(make_cmdp(**{**CYCLE, "cost_limit": "3/2"}), variant)
     assert result.kind == "cycle" and result.period == 2
 
 
@@ -94,15 +97,15 @@ def test_reported_cycles_are_real_cycles(cmdp):
     for variant in EXACT_VARIANTS:
         result = run_iteration(cmdp, variant)
         for k, policy in enumerate(result.cycle):
-            following, _ = step(cmdp, variant, np.array(policy), np.zeros(cmdp.r.shape))
+            following, _ = evaluate_relabel_improve(cmdp, variant, np.array(policy), np.zeros(cmdp.r.shape))
             assert tuple(following) == result.cycle[(k + 1) % result.period]
 
 
 def test_partial_cost_evaluation_converges_to_exact_q_cost():
     cmdp = make_cmdp(**SUBOPTIMAL_FIXED_POINT)
     policy = np.array([0, 1])
-    q_partial = cost_estimate(cmdp, policy, np.zeros(cmdp.r.shape), sweeps=60)
-    np.testing.assert_allclose(q_partial, cost_estimate(cmdp, policy, None, sweeps=None), atol=1e-12)
+    q_partial = cost_estimate(cmdp, policy, np.zeros(cmdp.r.shape), cost_updates=60)
+    np.testing.assert_allclose(q_partial, cost_estimate(cmdp, policy, None, cost_updates=None), atol=1e-12)
 
 
 def test_filter_keeps_cheapest_actions_where_all_are_unsafe():

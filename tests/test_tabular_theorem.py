@@ -13,30 +13,32 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, strategies as st
 
-from tabular.cmdp import cmdps, make_cmdp
+from tabular.cmdp import make_cmdp
 from tabular.evaluation import TOL, policy_index
+from tabular.relabel import PENALTIES, max_abs_reward
 from tabular.search import SEARCHES_BY_NAME, minimal_example
-from tabular.theorem import (PENALTIES, brute_force, check_theorem, format_counterexample, main,
-                             problem2_solutions, problem3_solutions, reward_bound)
+from tabular.strategies import cmdps
+from tabular.theorem import (brute_force, check_theorem, format_counterexample, main, problem2_solutions,
+                             problem3_solutions)
 
 SIGNS = ("nonneg", "mixed")
 
 # ---- minimal counterexamples (python -m tabular.search); every P row is deterministic here.
 # Same CMDP for R_max and V_max: s1's action a1 earns 1 but costs 1 per step.
 FORWARD_NONNEG = dict(P=[[[0, 1], [1, 0]], [[0, 1], [0, 1]]], r=[[0, 0], [0, 1]],
-                      c=[[2, 2], [0, 1]], gamma="1/2", kappa=2)
+                      c=[[2, 2], [0, 1]], gamma="1/2", cost_limit=2)
 # Same CMDP fails (2)=>(3) and (3)=>(2) for R_max with mixed-sign rewards.
 R_MAX_MIXED = dict(P=[[[1, 0], [0, 1]], [[0, 1], [0, 1]]], r=[[-1, 0], [0, 0]],
-                   c=[[0, 1], [0, 0]], gamma="1/2", kappa=0)
+                   c=[[0, 1], [0, 0]], gamma="1/2", cost_limit=0)
 FORWARD_V_MAX_MIXED = dict(P=[[[0, 1], [1, 0]], [[1, 0], [0, 1]]], r=[[0, 0], [0, -1]],
-                           c=[[1, 1], [0, 0]], gamma="1/2", kappa=1)
-ZERO_REWARD = dict(P=[[[1], [1]]], r=[[0, 0]], c=[[0, 1]], gamma="1/2", kappa=0)
+                           c=[[1, 1], [0, 0]], gamma="1/2", cost_limit=1)
+ZERO_REWARD = dict(P=[[[1], [1]]], r=[[0, 0]], c=[[0, 1]], gamma="1/2", cost_limit=0)
 BACKWARD_R_MAX_NONNEG_TIE = dict(P=[[[0, 1], [1, 0]], [[0, 1], [0, 1]]], r=[[0, 0], [0, 1]],
-                                 c=[[1, 0], [0, 0]], gamma="1/2", kappa="1/2")
+                                 c=[[1, 0], [0, 0]], gamma="1/2", cost_limit="1/2")
 BACKWARD_R_MAX_NONNEG_STRICT = dict(P=[[[1, 0], [0, 1]], [[0, 1], [0, 1]]], r=[[0, 0], [0, 1]],
-                                    c=[[0, 1], [0, 0]], gamma="3/4", kappa=0)
+                                    c=[[0, 1], [0, 0]], gamma="3/4", cost_limit=0)
 BACKWARD_V_MAX_MIXED = dict(P=[[[1, 0, 0], [1, 0, 0]], [[0, 0, 1], [0, 1, 0]], [[0, 0, 1], [0, 0, 1]]],
-                            r=[[0, 0], [0, -1], [0, 1]], c=[[0, 0], [1, 0], [0, 0]], gamma="1/2", kappa=0)
+                            r=[[0, 0], [0, -1], [0, 1]], c=[[0, 0], [1, 0], [0, 0]], gamma="1/2", cost_limit=0)
 
 
 def verified(example: dict, penalty: str, exact: bool):
@@ -72,7 +74,7 @@ def test_backward_direction_holds_under_condition_P(penalty, sign, data):
 @given(cmdps(max_states=3, max_actions=2))
 def test_v_max_with_nonnegative_nonzero_reward_satisfies_P_and_backward_direction(cmdp):
     """V_max penalty, r >= 0, r != 0: P always holds, so (3)=>(2) held on every generated CMDP."""
-    assume(reward_bound(cmdp) > 0)
+    assume(max_abs_reward(cmdp) > 0)
     check = check_theorem(cmdp, "V_max")
     assert check.penalty_condition and check.backward_holds
 
@@ -80,7 +82,7 @@ def test_v_max_with_nonnegative_nonzero_reward_satisfies_P_and_backward_directio
 @given(cmdps(max_states=3, max_actions=2, gammas=(0.25, 0.3, 0.45)))
 def test_r_max_with_nonnegative_reward_and_gamma_below_half_satisfies_backward_direction(cmdp):
     """R_max penalty, r >= 0, r != 0, gamma < 1/2: P holds, and (3)=>(2) held on every CMDP."""
-    assume(reward_bound(cmdp) > 0)
+    assume(max_abs_reward(cmdp) > 0)
     check = check_theorem(cmdp, "R_max")
     assert check.penalty_condition and check.backward_holds
 
@@ -193,7 +195,7 @@ def test_backward_fails_strictly_for_v_max_with_mixed_reward(exact):
 
 def test_hypothesis_finds_and_shrinks_zero_reward_counterexample():
     cmdp = minimal_example(SEARCHES_BY_NAME["backward/zero-reward"], max_examples=300)
-    assert (cmdp.n_states, cmdp.n_actions) == (1, 2) and reward_bound(cmdp) == 0
+    assert (cmdp.n_states, cmdp.n_actions) == (1, 2) and max_abs_reward(cmdp) == 0
     assert not check_theorem(cmdp, "V_max").backward_holds
 
 
@@ -206,7 +208,7 @@ def test_hypothesis_finds_and_shrinks_forward_counterexample_for_v_max():
 
 def test_format_counterexample_is_readable():
     text = format_counterexample(make_cmdp(**FORWARD_NONNEG, exact=True), "V_max", tol=0)
-    for needle in ("gamma=1/2 kappa=2", "s1 a1: r=1 c=1 -> s1:1", "penalty V_max = 2",
+    for needle in ("gamma=1/2 cost_limit=2", "s1 a1: r=1 c=1 -> s1:1", "penalty V_max = 2",
                    "[0, 1]   False [1, 2]", "(2)=>(3) holds: False"):
         assert needle in text
 
