@@ -88,10 +88,10 @@ class RunSpec:
 def sweep_specs(tasks: list[str], methods: list[str], seeds: list[int], cost_limits: list[float]) -> list[RunSpec]:
     specs = []
     for task in tasks:
-        default_kappa = carl.TASKS[task].cost_limit
+        default_limit = carl.TASKS[task].cost_limit
         for method in methods:
-            limits = [default_kappa] + ([k for k in cost_limits if k != default_kappa] if method == "CARL" else [])
-            specs += [RunSpec(task, method, seed, kappa) for kappa in limits for seed in seeds]
+            limits = [default_limit] + ([k for k in cost_limits if k != default_limit] if method == "CARL" else [])
+            specs += [RunSpec(task, method, seed, limit) for limit in limits for seed in seeds]
     return specs
 
 
@@ -265,10 +265,10 @@ def results_table(rows: list[dict], preset_note: str) -> str:
         lines += ["", "CARL at each cost limit (Table 4):", "", "| Task | kappa | reward ↑ | cost ↓ | safe |",
                   "|---|---|---|---|---|"]
         for task in tasks:
-            for kappa in sorted({r["cost_limit"] for r in limit_rows if r["task"] == task}):
-                runs = [r for r in limit_rows if r["task"] == task and r["cost_limit"] == kappa]
+            for cost_limit in sorted({r["cost_limit"] for r in limit_rows if r["task"] == task}):
+                runs = [r for r in limit_rows if r["task"] == task and r["cost_limit"] == cost_limit]
                 cost = [r["norm_cost"] for r in runs]
-                lines.append(f"| {task} | {kappa:g} | {mean_std([r['norm_reward'] for r in runs])} | "
+                lines.append(f"| {task} | {cost_limit:g} | {mean_std([r['norm_reward'] for r in runs])} | "
                              f"{mean_std(cost)} | {'yes' if np.mean(cost) <= 1 else 'no'} |")
     return "\n".join(lines) + "\n"
 
@@ -303,10 +303,10 @@ def plot_all(root: Path, rows: list[dict]) -> None:
     import matplotlib.pyplot as plt
 
     for task in sorted({r["task"] for r in rows}):
-        kappa = carl.TASKS[task].cost_limit
+        cost_limit = carl.TASKS[task].cost_limit
         fig, (ax_reward, ax_cost) = plt.subplots(1, 2, figsize=(11, 4))
         for method in METHODS:
-            dirs = [p.parent for p in root.glob(f"{task}/{method}/kappa{kappa:g}/seed*/eval.json")]
+            dirs = [p.parent for p in root.glob(f"{task}/{method}/kappa{cost_limit:g}/seed*/eval.json")]
             if not dirs:
                 continue
             steps, reward, cost = learning_curves(dirs)
@@ -319,20 +319,20 @@ def plot_all(root: Path, rows: list[dict]) -> None:
             ax.set_xlabel("updates")
             ax.set_ylabel(name)
         ax_reward.legend(fontsize=8)
-        fig.suptitle(f"{task}: evaluation during training (mean ± std over seeds, kappa = {kappa:g})")
+        fig.suptitle(f"{task}: evaluation during training (mean ± std over seeds, kappa = {cost_limit:g})")
         fig.tight_layout()
         fig.savefig(root / f"learning_curves_{task}.png", dpi=110)
         plt.close(fig)
         plot_cost_limits(root, task, [r for r in rows if r["task"] == task and r["method"] == "CARL"], plt)
-        plot_fqe_check(root, task, kappa, plt)
+        plot_fqe_check(root, task, cost_limit, plt)
         plot_episodes(root, task, [r for r in rows if r["task"] == task], plt)
 
 
-def plot_fqe_check(root: Path, task: str, kappa: float, plt) -> None:
+def plot_fqe_check(root: Path, task: str, cost_limit: float, plt) -> None:
     """The cost critic over training, a line per (method, seed): mean Q_c of the batch against its bound
     c_max/(1-gamma), the relabeled share, FQE's Monte-Carlo check on the evaluation episodes, and the reward."""
     runs = []
-    for progress in sorted(root.glob(f"{task}/*/kappa{kappa:g}/seed*/progress.csv")):
+    for progress in sorted(root.glob(f"{task}/*/kappa{cost_limit:g}/seed*/progress.csv")):
         rows = [r for r in csv.DictReader(progress.open()) if r.get("cost_q")]
         if rows:
             runs.append((f"{progress.parents[2].name} {progress.parent.name}", rows))
@@ -348,7 +348,7 @@ def plot_fqe_check(root: Path, task: str, kappa: float, plt) -> None:
         axes[2].plot(eval_steps, [float(r["mc_cost_q"]) for r in evals], color=line.get_color(), marker=".")
         axes[2].plot(eval_steps, [float(r["mc_cost_return"]) for r in evals], color=line.get_color(), linestyle=":")
         axes[3].plot(eval_steps, [float(r["norm_reward_mean"]) for r in evals], color=line.get_color(), marker=".")
-    config = json.loads(next(root.glob(f"{task}/*/kappa{kappa:g}/seed*/config.json")).read_text())
+    config = json.loads(next(root.glob(f"{task}/*/kappa{cost_limit:g}/seed*/config.json")).read_text())
     bound = 1.0 / (1 - config["gamma"])  # per-step costs of the Bullet and Safety-Gymnasium tasks are 0 or 1
     axes[0].axhline(bound, color="k", linestyle="--", linewidth=1, label="1/(1-gamma)")
     titles = ["mean Q_c(s, a) of the batch", "share of the batch relabeled",
@@ -357,7 +357,7 @@ def plot_fqe_check(root: Path, task: str, kappa: float, plt) -> None:
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("updates")
     axes[0].legend(fontsize=7)
-    fig.suptitle(f"{task}: the FQE cost critic over training (kappa = {kappa:g})")
+    fig.suptitle(f"{task}: the FQE cost critic over training (kappa = {cost_limit:g})")
     fig.tight_layout()
     fig.savefig(root / f"fqe_check_{task}.png", dpi=100)
     plt.close(fig)
@@ -384,8 +384,8 @@ def plot_cost_limits(root: Path, task: str, rows: list[dict], plt) -> None:
 
 def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
     """Fig. 3: CARL's evaluation episodes over the dataset's episodes in (cost, reward) space."""
-    info, kappa = carl.TASKS[task], carl.TASKS[task].cost_limit
-    carl_dirs = sorted(root.glob(f"{task}/CARL/kappa{kappa:g}/seed*/eval.json"))
+    info, cost_limit = carl.TASKS[task], carl.TASKS[task].cost_limit
+    carl_dirs = sorted(root.glob(f"{task}/CARL/kappa{cost_limit:g}/seed*/eval.json"))
     if not carl_dirs:
         return
     data = carl.load_dataset(json.loads((carl_dirs[0].parent / "config.json").read_text())["dataset"], info)
@@ -397,7 +397,7 @@ def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
     for path in carl_dirs:
         result = json.loads(path.read_text())
         ax.scatter(result["episode_costs"], result["episode_returns"], s=16, label=f"CARL {path.parent.name}")
-    ax.axvline(kappa, color="k", linestyle="--", linewidth=1, label=f"kappa = {kappa:g}")
+    ax.axvline(cost_limit, color="k", linestyle="--", linewidth=1, label=f"kappa = {cost_limit:g}")
     ax.set_xlabel("episode cost")
     ax.set_ylabel("episode return")
     ax.legend(fontsize=8)

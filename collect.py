@@ -475,13 +475,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
+    signal.signal(signal.SIGTERM, carl.raise_terminated)  # SLURM, Ray, docker stop: stop as on Ctrl-C
     try:
         path = build_dataset(args.task, out=Path(args.out) if args.out else None, seed=args.seed,
                              env_steps=args.env_steps, workers=args.workers, episodes=args.episodes,
                              progress=not args.no_progress)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, carl.Terminated) as stop:
         print("\ninterrupted; no dataset written", file=sys.stderr)
-        raise SystemExit(130)
+        raise SystemExit(143 if isinstance(stop, carl.Terminated) else 130)
     except (RuntimeError, ValueError, OSError) as err:
         print(f"collect.py: error: {err}", file=sys.stderr)
         raise SystemExit(1)

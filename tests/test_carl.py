@@ -341,7 +341,9 @@ def test_existing_run_dir_is_not_overwritten(dataset, tmp_path):
     assert result.returncode == 2 and "--resume" in result.stderr
 
 
-def test_ctrl_c_writes_a_checkpoint(dataset, tmp_path):
+@pytest.mark.parametrize("signum, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_ctrl_c_and_sigterm_write_a_checkpoint(dataset, tmp_path, signum, code):
+    """Ctrl-C, and SIGTERM (SLURM, Ray, docker stop), save a checkpoint before the run exits."""
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, str(ROOT / "carl.py"), "--dataset", str(dataset), "--steps", "100000",
                              "--eval-every", "100000", *SMALL, "--out", str(out)],
@@ -349,9 +351,9 @@ def test_ctrl_c_writes_a_checkpoint(dataset, tmp_path):
     deadline = time.time() + 120
     while not ((out / "progress.csv").exists() and len(read_progress(out)) >= 2) and time.time() < deadline:
         time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == code, stderr
     state = torch.load(out / "checkpoint.pt", weights_only=False)
     assert state["step"] >= 100 and "--resume" in stderr
 

@@ -1,6 +1,7 @@
 """Tests of the dataset builder: the file schema, the cost and grid filters, atomic writes, a real collection."""
 import json
 import warnings
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -178,3 +179,22 @@ def test_short_collection_on_carrun_writes_a_valid_dataset(tmp_path):
     assert summary["dataset"]["episodes"] == len(bounds)
     assert (tmp_path / "car.hdf5.png").stat().st_size > 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["car.hdf5", "car.hdf5.png", "car.hdf5.summary.json"]
+
+
+def test_sigterm_stops_a_build_without_a_file(tmp_path):
+    """SIGTERM (SLURM, Ray, docker stop) ends a build like Ctrl-C: exit 143, nothing at --out, no temporary file."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "b.hdf5"
+    proc = subprocess.Popen([sys.executable, str(Path(collect.__file__)), "--task", "BallRun", "--env-steps", "200000",
+                             "--out", str(out), "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    time.sleep(8)  # the learner processes are up and stepping
+    proc.send_signal(signal.SIGTERM)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 143, stderr
+    assert "no dataset written" in stderr
+    assert list(tmp_path.iterdir()) == []
