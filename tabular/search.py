@@ -1,9 +1,10 @@
-"""Hypothesis searches that find and shrink minimal counterexamples to Theorem 1 and §5.1 cycles.
+"""Hypothesis searches that find and shrink minimal counterexamples to Theorem 1, §5.1 cycles and
+CMDPs on which the small-step iteration (tabular.incremental) does not converge.
 
 Each search looks for a CMDP satisfying a condition, trying 1, 2, ... states in turn so the
 result is minimal in S first and then shrunk by hypothesis. ``python -m tabular.search`` prints
-every minimal example readably (the examples hard-coded in tests/test_tabular_theorem.py and
-tests/test_tabular_oscillation.py were produced this way).
+every minimal example readably (the examples hard-coded in tests/test_tabular_theorem.py,
+tests/test_tabular_oscillation.py and tests/test_tabular_incremental.py were produced this way).
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ from hypothesis.errors import NoSuchExample
 from tabular.cli import OneLineErrorParser, bounded_int
 from tabular.cmdp import CMDP
 from tabular.evaluation import cost_q_of_policies, policy_iteration, q_of_policy
+from tabular.incremental import StepSizes, fails_to_converge, run_cmdp
 from tabular.oscillation import VARIANTS_BY_NAME, Variant, run_iteration
 from tabular.relabel import max_abs_reward, relabeled_reward
 from tabular.strategies import cmdps
@@ -68,6 +70,10 @@ def solve_margin(cmdp: CMDP, variant: Variant, policy) -> float:
     return float(np.min(q_star[:, -1] - q_star[:, -2]))
 
 
+INCREMENTAL_EQUAL_STEPS = StepSizes(0.1, 0.1, 0.1)      # carl.py-like: both critics and the actor at one rate
+INCREMENTAL_FAST_CRITICS = StepSizes(1.0, None, 0.03)   # two time scales: critics much faster than the actor
+
+
 def cycles_without_ties(variant_name: str, margin: float = 1e-6):
     """The exact iteration of `variant_name` cycles and every solve on the cycle is tie-free."""
     variant = VARIANTS_BY_NAME[variant_name]
@@ -95,6 +101,12 @@ SEARCHES = (
            backward_fails("V_max", strict=True), "mixed", max_reward=1),
     Search("cycle/full relabel R_max", "the full-step relabel iteration cycles, no ties in any solve",
            cycles_without_ties("full relabel R_max")),
+    Search("incremental/equal steps", "the small-step iteration does not converge at a_c = a_r = a_pi = 0.1",
+           fails_to_converge(INCREMENTAL_EQUAL_STEPS)),
+    Search("incremental/equal steps, large", "... and pi keeps moving by >= 0.25 (a_c = a_r = a_pi = 0.1)",
+           fails_to_converge(INCREMENTAL_EQUAL_STEPS, min_amplitude=0.25)),
+    Search("incremental/fast critics", "no convergence with a_c = 1, exact Q_r and a_pi = 0.03",
+           fails_to_converge(INCREMENTAL_FAST_CRITICS)),
 )
 SEARCHES_BY_NAME = {search.name: search for search in SEARCHES}
 
@@ -122,7 +134,8 @@ def main(argv=None) -> None:
     parser = OneLineErrorParser(
         prog="python -m tabular.search",
         description="Find and shrink (hypothesis, derandomized) minimal counterexamples to each "
-                    "failing direction of Theorem 1 and a tie-free cycle of the §5.1 iteration.")
+                    "failing direction of Theorem 1, a tie-free cycle of the §5.1 iteration and "
+                    "CMDPs on which the small-step iteration (tabular.incremental) does not converge.")
     parser.add_argument("--only", choices=list(SEARCHES_BY_NAME), help="run a single search")
     parser.add_argument("--max-examples", type=bounded_int(1), default=3000, help="hypothesis examples per state count")
     args = parser.parse_args(argv)
@@ -137,6 +150,11 @@ def main(argv=None) -> None:
         print(format_counterexample(cmdp, penalty))
         if search.name.startswith("cycle"):
             print(run_iteration(cmdp, VARIANTS_BY_NAME["full relabel R_max"]))
+        if search.name.startswith("incremental"):
+            for steps in (INCREMENTAL_EQUAL_STEPS, INCREMENTAL_FAST_CRITICS):
+                result = run_cmdp(cmdp, steps)
+                print(f"{steps.name}: {result.kind[0]}, period {result.period[0]}, "
+                      f"amplitude {result.amplitude[0]:.4f}")
         print(as_literal(cmdp))
 
 

@@ -129,5 +129,6 @@ def test_relabel_keeps_the_reward_within_the_cost_limit_else_minus_the_penalty()
 
 
 def test_library_modules_do_not_import_hypothesis():
-    code = "import sys, tabular.theorem, tabular.oscillation; assert 'hypothesis' not in sys.modules"
+    code = ("import sys, tabular.theorem, tabular.oscillation, tabular.incremental; "
+            "assert 'hypothesis' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
