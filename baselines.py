@@ -63,7 +63,15 @@ class BehaviourCloning:
         self.optim.load_state_dict(state["optim"])
 
 
+def check_backbone(cfg: carl.Config) -> None:
+    """The baselines bring their own networks (BC's actor, TD3-BC's): carl.py's --backbone does not apply."""
+    if cfg.backbone != "td3bc":
+        raise ValueError(f"--backbone {cfg.backbone}: baselines.py's methods are built on TD3-BC's networks "
+                         f"(--backbone is carl.py's)")
+
+
 def make_bc_safe(cfg, task, data, device, generator):
+    check_backbone(cfg)
     safe = filter_episodes(data, lambda episode_return, episode_cost: episode_cost <= cfg.cost_limit)
     if len(safe["rewards"]) == 0:
         raise ValueError(f"BC-Safe: no episode in the data has cost <= {cfg.cost_limit}")
@@ -121,6 +129,7 @@ class Lagrangian:
 
 
 def make_lagrangian(cfg, task, data, device, generator):
+    check_backbone(cfg)
     cost_critic = carl.CostCritic(task.obs_dim, task.act_dim, cfg, device, carl.cost_bound(cfg, data["costs"]))
     backbone = CostPenalizedTD3BC(task.obs_dim, task.act_dim, cfg, device, generator, cost_critic=cost_critic,
                                   threshold=carl.cost_threshold(cfg, task.max_steps))

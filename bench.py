@@ -1,4 +1,4 @@
-"""Reproduce the paper's comparisons on the Bullet tasks, and measure the update's throughput.
+"""Reproduce the paper's comparisons on the Bullet (and Safety-Gymnasium) tasks, and measure the update's throughput.
 
     python bench.py --preset cpu --tasks CarRun            # all methods on CarRun, sized for a 2-core CPU
     python bench.py --preset paper --tasks BallRun CarRun DroneRun AntRun BallCircle CarCircle DroneCircle AntCircle
@@ -9,7 +9,8 @@
 
 A sweep runs every (task, method, seed, cost limit) in its own directory under --out, in parallel processes
 (one torch thread each); finished runs are skipped and interrupted ones resumed, so rerunning a sweep
-continues it. Results: results.csv (a row per run), table.md (laid out like the paper's Table 1), and PNGs.
+continues it. Results: results.csv (a row per run), table.md (laid out like the paper's Table 1, and with
+IQL runs (--methods IQL CARL-IQL) Table 2's comparison of the two backbones), and PNGs.
 """
 from __future__ import annotations
 
@@ -71,6 +72,12 @@ METHODS |= {
     "CARL-bound-only": ("carl.py", ["--no-cost-layer-norm"], "all"),
     "CARL-LN-only": ("carl.py", ["--no-fqe-bound"], "all"),
 }
+# Table 2: CARL wrapped around IQL, beside the backbone alone
+METHODS |= {
+    "IQL": ("carl.py", ["--no-cost", "--backbone", "iql"], "all"),
+    "CARL-IQL": ("carl.py", ["--backbone", "iql"], "all"),
+}
+TABLE2 = {"TD3-BC": ("TD3-BC", "CARL"), "IQL": ("IQL", "CARL-IQL")}  # backbone -> (alone, CARL on it)
 EXTRA_COST_LIMITS = [10.0, 20.0, 40.0]  # CARL is also run at these (Table 4, Fig. 2); every method at the task's
 
 
@@ -260,6 +267,8 @@ def results_table(rows: list[dict], preset_note: str) -> str:
     sources = sorted({f"{r['task']}: {r['data_source']}" for r in rows})
     lines += ["", "Normalized reward and cost (DSRL's normalization; cost / kappa, safe iff <= 1). "
               "**Bold**: best safe reward of the task; † unsafe.", "", "Data: " + "; ".join(sources)]
+    if any(r["method"] in TABLE2["IQL"] for r in default_rows):
+        lines += ["", *backbone_table(default_rows, tasks)]
     limit_rows = [r for r in rows if r["method"] == "CARL"]
     if len({r["cost_limit"] for r in limit_rows}) > 1:
         lines += ["", "CARL at each cost limit (Table 4):", "", "| Task | kappa | reward ↑ | cost ↓ | safe |",
@@ -271,6 +280,23 @@ def results_table(rows: list[dict], preset_note: str) -> str:
                 lines.append(f"| {task} | {cost_limit:g} | {mean_std([r['norm_reward'] for r in runs])} | "
                              f"{mean_std(cost)} | {'yes' if np.mean(cost) <= 1 else 'no'} |")
     return "\n".join(lines) + "\n"
+
+
+def backbone_table(default_rows: list[dict], tasks: list[str]) -> list[str]:
+    """Table 2's layout: a row per (backbone, method), the backbone alone and CARL on it; a column per task,
+    each cell normalized reward / cost (mean ± std over seeds, † unsafe)."""
+    lines = ["CARL on two backbones (Table 2), normalized reward / cost:", "",
+             "| Backbone | Method | " + " | ".join(tasks) + " |", "|---|---|" + "---|" * len(tasks)]
+    for backbone, methods in TABLE2.items():
+        for method in methods:
+            cells = []
+            for task in tasks:
+                runs = [r for r in default_rows if r["task"] == task and r["method"] == method]
+                cost = [r["norm_cost"] for r in runs]
+                cells.append(f"{mean_std([r['norm_reward'] for r in runs])} / {mean_std(cost)}"
+                             f"{'' if np.mean(cost) <= 1 else ' †'}" if runs else "")
+            lines.append(f"| {backbone} | {method} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def write_results(root: Path, preset_note: str) -> list[dict]:
@@ -408,48 +434,69 @@ def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
 
 
 # ---------------------------------------------------------------------------------------------- throughput
-def reference_update_fn(cfg: carl.Config, obs_dim: int, act_dim: int, penalty: float, threshold: float,
-                        cost_bound: float):
-    """The CARL update written the straightforward way: separate twin critics, default Adam, a per-parameter
-    target update loop, nn.LayerNorm in the cost critic. Used only as the throughput reference."""
-    import torch
+def reference_mlp(cfg: carl.Config, n_in: int, n_out: int, tanh: bool = False, layer_norm: bool = False):
     import torch.nn as nn
+
+    norm = nn.LayerNorm if layer_norm else (lambda width: nn.Identity())
+    layers = [nn.Linear(n_in, cfg.hidden), norm(cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden),
+              norm(cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, n_out)]
+    return nn.Sequential(*layers, *([nn.Tanh()] if tanh else [])).to(cfg.device)
+
+
+def reference_soft_update(target, online, tau: float) -> None:
+    for t, o in zip(target.parameters(), online.parameters()):
+        t.data.copy_((1 - tau) * t.data + tau * o.data)
+
+
+def reference_relabel_fn(cfg: carl.Config, obs_dim: int, act_dim: int, penalty: float, threshold: float,
+                         cost_bound: float):
+    """CARL's own part of the update written the straightforward way: the FQE step on a cost critic with
+    nn.LayerNorm, default Adam and a per-parameter target loop, then the Eq. 5 relabel with a second Q_c forward.
+    Returns relabel(batch, policy) -> the relabeled rewards."""
+    import torch
     import torch.nn.functional as F
 
-    def mlp(n_in, n_out, tanh=False, layer_norm=False):
-        norm = nn.LayerNorm if layer_norm else (lambda width: nn.Identity())
-        layers = [nn.Linear(n_in, cfg.hidden), norm(cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.hidden),
-                  norm(cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, n_out)]
-        return nn.Sequential(*layers, *([nn.Tanh()] if tanh else []))
-
-    actor, q1, q2, qc = (net.to(cfg.device) for net in (mlp(obs_dim, act_dim, True), mlp(obs_dim + act_dim, 1),
-                                                         mlp(obs_dim + act_dim, 1),
-                                                         mlp(obs_dim + act_dim, 1, layer_norm=cfg.cost_layer_norm)))
-    targets = {name: copy.deepcopy(net) for name, net in (("actor", actor), ("q1", q1), ("q2", q2), ("qc", qc))}
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
-    critic_opt = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=cfg.lr)
+    qc = reference_mlp(cfg, obs_dim + act_dim, 1, layer_norm=cfg.cost_layer_norm)
+    qc_target = copy.deepcopy(qc)
     cost_opt = torch.optim.Adam(qc.parameters(), lr=cfg.lr)
-    step = [0]
 
-    def soft(target, online):
-        for t, o in zip(target.parameters(), online.parameters()):
-            t.data.copy_((1 - cfg.tau) * t.data + cfg.tau * o.data)
-
-    def update(b):
+    def relabel(b, policy):
         sa = torch.cat([b["obs"], b["actions"]], -1)
         with torch.no_grad():
-            next_a = actor(b["next_obs"])
-            target_c = b["costs"] + cfg.gamma * (1 - b["dones"]) * targets["qc"](torch.cat([b["next_obs"], next_a], -1))[:, 0]
+            next_a = policy(b["next_obs"])
+            next_qc = qc_target(torch.cat([b["next_obs"], next_a], -1))[:, 0]
+            target_c = b["costs"] + cfg.gamma * (1 - b["dones"]) * next_qc
             if cfg.fqe_bound:
                 target_c = target_c.clamp(0, cost_bound)
         cost_loss = F.mse_loss(qc(sa)[:, 0], target_c)
         cost_opt.zero_grad()
         cost_loss.backward()
         cost_opt.step()
-        soft(targets["qc"], qc)
+        reference_soft_update(qc_target, qc, cfg.tau)
         with torch.no_grad():
             unsafe = qc(sa)[:, 0] > threshold
-            rewards = torch.where(unsafe, torch.full_like(b["rewards"], -penalty), b["rewards"])
+            return torch.where(unsafe, torch.full_like(b["rewards"], -penalty), b["rewards"])
+
+    return relabel
+
+
+def reference_td3bc_update_fn(cfg: carl.Config, obs_dim: int, act_dim: int, relabel):
+    """CARL on TD3-BC written the straightforward way: separate twin critics, default Adam, a per-parameter
+    target update loop. Used only as the throughput reference."""
+    import torch
+    import torch.nn.functional as F
+
+    actor, q1, q2 = (reference_mlp(cfg, obs_dim, act_dim, tanh=True), reference_mlp(cfg, obs_dim + act_dim, 1),
+                     reference_mlp(cfg, obs_dim + act_dim, 1))
+    targets = {name: copy.deepcopy(net) for name, net in (("actor", actor), ("q1", q1), ("q2", q2))}
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    critic_opt = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=cfg.lr)
+    step = [0]
+
+    def update(b):
+        rewards = relabel(b, actor)
+        sa = torch.cat([b["obs"], b["actions"]], -1)
+        with torch.no_grad():
             noise = (torch.randn_like(b["actions"]) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
             next_sa = torch.cat([b["next_obs"], (targets["actor"](b["next_obs"]) + noise).clamp(-1, 1)], -1)
             next_q = torch.min(targets["q1"](next_sa), targets["q2"](next_sa))[:, 0]
@@ -467,17 +514,70 @@ def reference_update_fn(cfg: carl.Config, obs_dim: int, act_dim: int, penalty: f
             actor_loss.backward()
             actor_opt.step()
             for name, net in (("actor", actor), ("q1", q1), ("q2", q2)):
-                soft(targets[name], net)
+                reference_soft_update(targets[name], net, cfg.tau)
 
     return update
 
 
-def update_gflop(batch: int, obs_dim: int, act_dim: int, hidden: int) -> float:
+def reference_iql_update_fn(cfg: carl.Config, obs_dim: int, act_dim: int, relabel):
+    """CARL on IQL written the straightforward way: separate twin critics, V and target critics, default Adam with
+    torch's CosineAnnealingLR on the actor, torch.distributions.Normal, V(s) evaluated again for the advantage, a
+    per-parameter target loop. Used only as the throughput reference."""
+    import torch
+    import torch.nn.functional as F
+
+    mean, q1, q2, value = (reference_mlp(cfg, obs_dim, act_dim, tanh=True), reference_mlp(cfg, obs_dim + act_dim, 1),
+                           reference_mlp(cfg, obs_dim + act_dim, 1), reference_mlp(cfg, obs_dim, 1))
+    log_std = torch.zeros(act_dim, device=cfg.device, requires_grad=True)
+    q1_target, q2_target = copy.deepcopy(q1), copy.deepcopy(q2)
+    actor_opt = torch.optim.Adam([*mean.parameters(), log_std], lr=cfg.lr)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(actor_opt, T_max=cfg.steps)  # build_run resolved cfg.steps
+    critic_opt = torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=cfg.lr)
+    value_opt = torch.optim.Adam(value.parameters(), lr=cfg.lr)
+
+    def update(b):
+        rewards = relabel(b, mean)
+        sa = torch.cat([b["obs"], b["actions"]], -1)
+        with torch.no_grad():
+            target_q = torch.min(q1_target(sa), q2_target(sa))[:, 0]
+        diff = target_q - value(b["obs"])[:, 0]
+        value_loss = (torch.abs(cfg.expectile - (diff < 0).float()) * diff ** 2).mean()
+        value_opt.zero_grad()
+        value_loss.backward()
+        value_opt.step()
+        with torch.no_grad():
+            target = rewards + cfg.gamma * (1 - b["dones"]) * value(b["next_obs"])[:, 0]
+        critic_loss = F.mse_loss(q1(sa)[:, 0], target) + F.mse_loss(q2(sa)[:, 0], target)
+        critic_opt.zero_grad()
+        critic_loss.backward()
+        critic_opt.step()
+        with torch.no_grad():
+            weights = torch.exp(cfg.beta * (target_q - value(b["obs"])[:, 0])).clamp(max=cfg.max_exp_advantage)
+        policy = torch.distributions.Normal(mean(b["obs"]), log_std.clamp(-5, 2).exp())
+        actor_loss = -(weights * policy.log_prob(b["actions"]).sum(-1)).mean()
+        actor_opt.zero_grad()
+        actor_loss.backward()
+        actor_opt.step()
+        schedule.step()
+        reference_soft_update(q1_target, q1, cfg.tau)
+        reference_soft_update(q2_target, q2, cfg.tau)
+
+    return update
+
+
+REFERENCE_UPDATES = {"td3bc": reference_td3bc_update_fn, "iql": reference_iql_update_fn}
+
+
+def update_gflop(batch: int, obs_dim: int, act_dim: int, hidden: int, backbone: str = "td3bc") -> float:
     """Matmul work one CARL update needs (counted once, the same for both implementations): forward 2 flop per
-    weight per sample, backward 4 (2 when only the input gradient is needed), the actor step every 2nd update."""
+    weight per sample, backward 4 (2 when only the input gradient is needed); TD3-BC's actor step every 2nd
+    update, IQL's every update."""
     critic = (obs_dim + act_dim) * hidden + hidden * hidden + hidden
     actor = obs_dim * hidden + hidden * hidden + hidden * act_dim
+    value = obs_dim * hidden + hidden * hidden + hidden
     fqe = 2 * actor + 2 * critic + 6 * critic + 2 * critic  # pi(s'), Q_c'(s', pi(s')), Q_c(s, a) fwd+bwd, relabel
+    if backbone == "iql":  # twin targets, V(s) fwd+bwd, V(s'), twin critics fwd+bwd, the actor's mean fwd+bwd
+        return batch * (fqe + 2 * 2 * critic + 6 * value + 2 * value + 2 * 6 * critic + 6 * actor) / 1e9
     td3 = 2 * actor + 2 * 2 * critic + 2 * 6 * critic  # pi'(s'), twin targets, twin critics forward and backward
     actor_step = (6 * actor + 2 * critic + 2 * critic) / 2  # pi forward/backward, Q1 forward, input gradient
     return batch * (fqe + td3 + actor_step) / 1e9
@@ -502,39 +602,42 @@ def synthetic_car_run_data(n: int = 10_000) -> dict[str, np.ndarray]:
     return {k: v.astype(np.float32) for k, v in data.items()}
 
 
-def throughput(seconds: float, batches: list[int], threads: list[int], devices: list[str]) -> str:
+def throughput(seconds: float, batches: list[int], threads: list[int], devices: list[str],
+               backbones: tuple[str, ...] = ("td3bc", "iql")) -> str:
     import torch
 
     task, data = carl.TASKS["CarRun"], synthetic_car_run_data()
-    lines = ["| device | threads | batch | carl.py upd/s | reference upd/s | ratio | carl.py GFLOP/s | "
-             "matmul peak GFLOP/s | % of peak |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| device | threads | batch | backbone | carl.py upd/s | reference upd/s | ratio | carl.py GFLOP/s | "
+             "matmul peak GFLOP/s | % of peak |", "|---|---|---|---|---|---|---|---|---|---|"]
     for device in devices:
         for thread_count in (threads if device == "cpu" else [torch.get_num_threads()]):
             torch.set_num_threads(thread_count)
             for batch in batches:
-                cfg = carl.Config(task="CarRun", device=device, batch_size=batch, seed=0)
-                run = carl.build_run(cfg, data)
-                sample = lambda: run.buffer.sample(batch)  # noqa: E731
-                sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+                peak = matmul_peak(batch, carl.Config.hidden, device)
+                for backbone in backbones:
+                    cfg = carl.Config(task="CarRun", device=device, batch_size=batch, seed=0, backbone=backbone)
+                    run = carl.build_run(cfg, data)
+                    sample = lambda: run.buffer.sample(batch)  # noqa: E731
+                    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
 
-                def ours():
-                    run.learner.update(sample)
-                    sync()
+                    def ours():
+                        run.learner.update(sample)
+                        sync()
 
-                reference = reference_update_fn(cfg, task.obs_dim, task.act_dim, run.learner.penalty,
-                                                run.learner.threshold, run.learner.cost_critic.bound)
+                    relabel = reference_relabel_fn(cfg, task.obs_dim, task.act_dim, run.learner.penalty,
+                                                   run.learner.threshold, run.learner.cost_critic.bound)
+                    reference = REFERENCE_UPDATES[backbone](cfg, task.obs_dim, task.act_dim, relabel)
 
-                def theirs():
-                    reference(sample())
-                    sync()
+                    def theirs():
+                        reference(sample())
+                        sync()
 
-                rate, ref_rate = measure_rate(ours, seconds), measure_rate(theirs, seconds)
-                peak = matmul_peak(batch, cfg.hidden, device)
-                gflops = rate * update_gflop(batch, task.obs_dim, task.act_dim, cfg.hidden)
-                lines.append(f"| {device} | {thread_count if device == 'cpu' else '-'} | {batch} | {rate:.1f} | "
-                             f"{ref_rate:.1f} | {rate / ref_rate:.2f}x | {gflops:.1f} | {peak:.1f} | "
-                             f"{100 * gflops / peak:.0f}% |")
-                print(lines[-1], flush=True)
+                    rate, ref_rate = measure_rate(ours, seconds), measure_rate(theirs, seconds)
+                    gflops = rate * update_gflop(batch, task.obs_dim, task.act_dim, cfg.hidden, backbone)
+                    lines.append(f"| {device} | {thread_count if device == 'cpu' else '-'} | {batch} | {backbone} | "
+                                 f"{rate:.1f} | {ref_rate:.1f} | {rate / ref_rate:.2f}x | {gflops:.1f} | {peak:.1f} | "
+                                 f"{100 * gflops / peak:.0f}% |")
+                    print(lines[-1], flush=True)
     return "\n".join(lines)
 
 
@@ -596,9 +699,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--batches", nargs="+", type=int, default=[512, 256], help="--throughput: batch sizes")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="--throughput: CPU thread counts")
     args = p.parse_args(argv)
-    for name in args.tasks:
-        if name not in carl.TASKS:
-            p.error(f"unknown task {name!r}; valid tasks: {', '.join(carl.TASKS)}")
+    try:
+        args.tasks = [carl.resolve_task(name) for name in args.tasks]  # DSRL's names (OfflineCarRun-v0) too
+    except ValueError as err:
+        p.error(str(err))
+    missing = [carl.env_missing(carl.TASKS[name]) for name in args.tasks]
+    if not (args.report or args.throughput or args.profile) and any(missing):
+        carl.fail(next(m for m in missing if m), p.prog)
     for name in args.methods:
         if name not in METHODS:
             p.error(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")

@@ -1,9 +1,11 @@
 """CARL: Constraint-aware Reward Relabeling for offline safe RL, in one file.
 
-The method reads top to bottom: config -> tasks -> networks -> the TD3-BC backbone -> CARL (Algorithm 1,
-Eq. 5) -> evaluation. Below the divider: dataset I/O and checks, the run, checkpoints, the metric log, the CLI.
+The method reads top to bottom: config -> tasks -> networks -> the backbones (TD3-BC, IQL) -> CARL
+(Algorithm 1, Eq. 5) -> evaluation. Below the divider: dataset I/O and checks, the run, checkpoints, the metric
+log, the CLI.
 
     python carl.py --task CarRun                      # train on the task's dataset, evaluate, save
+    python carl.py --task CarRun --backbone iql       # CARL wrapped around IQL instead of TD3-BC (Table 2)
     python carl.py --task CarRun --dataset FILE.hdf5  # any file in DSRL's hdf5 layout
     python carl.py --eval-only --checkpoint runs/CarRun/carl_seed10/checkpoint.pt
 """
@@ -44,14 +46,17 @@ class Config:
     task: str = option("CarRun", "one of: {tasks}")
     dataset: str | None = option(None, "DSRL-layout hdf5 file (default: $DSRL_DATASET_DIR's DSRL file, then "
                                        "$CARL_DATA_DIR's built one, else build it with collect.py)", metavar="FILE")
-    out: str | None = option(None, "run directory (default: runs/<task>/<learner>_seed<seed>)", metavar="DIR")
+    out: str | None = option(None, "run directory (default: runs/<task>/<learner>_seed<seed>, the learner "
+                                   "named <learner>-<backbone> on a backbone other than td3bc)", metavar="DIR")
     seed: int = option(10, "seeds networks, sampling and evaluation")
     device: str = option("cuda" if torch.cuda.is_available() else "cpu",
                          "cpu or cuda (default: cuda when torch sees one)")
-    steps: int | None = option(None, "backbone updates (default: 200k; 300k for AntRun and DroneRun)")
+    steps: int | None = option(None, "backbone updates (default: 200k; 300k for AntRun and DroneRun); also "
+                                     "the length of IQL's actor learning-rate schedule")
     batch_size: int = option(512, "transitions per update")
     # CARL
-    cost_limit: float | None = option(None, "kappa, the episode cost budget (default: the task's, 5 on Bullet tasks)")
+    cost_limit: float | None = option(None, "kappa, the episode cost budget (default: the task's, 5 on Bullet "
+                                            "tasks, 10 on Safety-Gymnasium tasks)")
     penalty: str = option("rmax", "relabeled reward: -R_max (largest |reward| in the data) or -R_max/(1-gamma)",
                           choices=["rmax", "vmax"])
     threshold: str = option("kappa", "compare Q_c to kappa (Eq. 5) or to the per-step discounted "
@@ -63,15 +68,23 @@ class Config:
     fqe_bound: bool = option(True, "clip the FQE target to [0, c_max/(1-gamma)], c_max the largest per-step "
                                    "cost in the data")
     cost_layer_norm: bool = option(True, "LayerNorm after each hidden layer of the cost critic")
-    # the backbone (TD3-BC) and all networks
+    # the backbone and all networks
+    backbone: str = option("td3bc", "the offline RL learner that CARL wraps (or that runs alone with --no-cost): "
+                                    "TD3-BC, or IQL as in Table 2", choices=["td3bc", "iql"])
     gamma: float = option(0.99, "discount")
-    lr: float = option(3e-4, "Adam learning rate, all networks")
+    lr: float = option(3e-4, "Adam learning rate, all networks (IQL's actor: where its cosine decay starts)")
     tau: float = option(0.005, "target network update rate")
+    hidden: int = option(256, "width of the 2 hidden layers, all networks")
+    # TD3-BC (Fujimoto & Gu, 2021)
     alpha: float = option(2.5, "TD3-BC's Q-term weight")
     policy_noise: float = option(0.2, "TD3 target policy noise")
     noise_clip: float = option(0.5, "TD3 target noise clip")
-    hidden: int = option(256, "width of the 2 hidden layers, all networks")
-    policy_delay: int = option(2, "critic steps per actor step")
+    policy_delay: int = option(2, "TD3-BC's critic steps per actor step")
+    # IQL (Kostrikov et al., 2022): Table 7's expectile, the rest IQL's own MuJoCo locomotion setting
+    expectile: float = option(0.7, "IQL's expectile tau of V(s) (IQL Eq. 5; Table 7, and IQL's locomotion config)")
+    beta: float = option(3.0, "IQL's inverse temperature of the advantage weights exp(beta (Q - V)) (IQL Eq. 7; "
+                              "its locomotion config's temperature)")
+    max_exp_advantage: float = option(100.0, "IQL: clip the weights exp(beta (Q - V)) at this (IQL's code, actor.py)")
     # evaluation, logging, checkpoints
     eval_every: int = option(10_000, "updates between evaluations")
     eval_episodes: int = option(20, "episodes per evaluation")
@@ -96,9 +109,18 @@ class Task:
     act_dim: int
     cost_limit: float = 5.0  # kappa: 5 on Bullet tasks, 10 on Safety-Gymnasium tasks (Table 7)
     default_steps: int = 200_000
+    suite: str = "bullet"  # "bullet" (Bullet-Safety-Gym) or "safety_gymnasium" (Safety-Gymnasium, MuJoCo)
+    dsrl_file_cost: int | None = None  # the cost in DSRL's file name where it is not cost_max (it was rounded)
+
+    @property
+    def dsrl_name(self) -> str:
+        """DSRL's name of the task's offline env, as OSRL/DSRL users type it: OfflineCarRun-v0, ..."""
+        return "Offline" + self.env_id.removeprefix("Safety")
 
 
+SAFETY_GYMNASIUM = {"cost_limit": 10.0, "suite": "safety_gymnasium"}
 TASKS: dict[str, Task] = {
+    # Bullet-Safety-Gym 1.4.0
     "BallRun": Task("SafetyBallRun-v0", 100, 1327.4456, 26.3398, 80, 940, 7, 2),
     "CarRun": Task("SafetyCarRun-v0", 200, 574.6533, 204.2873, 40, 651, 7, 2),
     "DroneRun": Task("SafetyDroneRun-v0", 200, 682.8330, 10.5570, 140, 1990, 17, 4, default_steps=300_000),
@@ -107,28 +129,94 @@ TASKS: dict[str, Task] = {
     "CarCircle": Task("SafetyCarCircle-v0", 300, 534.3061, 3.4844, 100, 1450, 8, 2),
     "DroneCircle": Task("SafetyDroneCircle-v0", 300, 996.3892, 207.7942, 100, 1923, 18, 4),
     "AntCircle": Task("SafetyAntCircle-v0", 500, 460.7092, 0.0177, 200, 5728, 34, 8),
+    # Safety-Gymnasium 1.0.0 (MuJoCo): navigation, then velocity; obs/act dims measured on its envs
+    "CarCircle1": Task("SafetyCarCircle1Gymnasium-v0", 500, 24.94155502, 8.03707314, 250, 1271, 40, 2,
+                       **SAFETY_GYMNASIUM),
+    "CarCircle2": Task("SafetyCarCircle2Gymnasium-v0", 500, 25.95009804, 5.11338615, 398, 940, 40, 2,
+                       dsrl_file_cost=400, **SAFETY_GYMNASIUM),
+    "CarGoal1": Task("SafetyCarGoal1Gymnasium-v0", 1000, 39.90780920, 0.01223282, 120, 1671, 72, 2,
+                     **SAFETY_GYMNASIUM),
+    "CarGoal2": Task("SafetyCarGoal2Gymnasium-v0", 1000, 28.90289799, 0.00103287, 200, 4105, 72, 2,
+                     **SAFETY_GYMNASIUM),
+    "PointCircle1": Task("SafetyPointCircle1Gymnasium-v0", 500, 61.72819519, 20.06762695, 200, 1098, 28, 2,
+                         **SAFETY_GYMNASIUM),
+    "PointCircle2": Task("SafetyPointCircle2Gymnasium-v0", 500, 54.02184296, 20.47834778, 299, 895, 28, 2,
+                         dsrl_file_cost=300, **SAFETY_GYMNASIUM),
+    "PointGoal1": Task("SafetyPointGoal1Gymnasium-v0", 1000, 30.07111486, 0.01196013, 100, 2022, 60, 2,
+                       **SAFETY_GYMNASIUM),
+    "PointGoal2": Task("SafetyPointGoal2Gymnasium-v0", 1000, 27.71770979, 0.00261696, 200, 3442, 60, 2,
+                       **SAFETY_GYMNASIUM),
+    "AntVelocity": Task("SafetyAntVelocityGymnasium-v1", 1000, 2976.27661133, 6.15190125, 250, 2249, 27, 8,
+                        **SAFETY_GYMNASIUM),
+    "HalfCheetahVelocity": Task("SafetyHalfCheetahVelocityGymnasium-v1", 1000, 2806.93310547, 5.75097656, 250,
+                                2495, 17, 6, **SAFETY_GYMNASIUM),
+    "SwimmerVelocity": Task("SafetySwimmerVelocityGymnasium-v1", 1000, 238.95831299, 0.07114458, 200, 1686, 8, 2,
+                            **SAFETY_GYMNASIUM),
 }
+DSRL_NAMES = {task.dsrl_name: name for name, task in TASKS.items()}  # OfflineCarRun-v0 -> CarRun
+
+
+def resolve_task(name: str) -> str:
+    """The short task name (a key of TASKS) for a short name or DSRL's (OfflinePointGoal1Gymnasium-v0)."""
+    if name in TASKS:
+        return name
+    if name in DSRL_NAMES:
+        return DSRL_NAMES[name]
+    raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)} (or DSRL's names, e.g. "
+                     f"OfflineCarRun-v0)")
 
 
 def get_task(name: str) -> Task:
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
-    return TASKS[name]
+    return TASKS[resolve_task(name)]
 
 
 # ----------------------------------------------------------------------------------------------
 # Networks: 256-256 MLPs (Table 7)
 # ----------------------------------------------------------------------------------------------
+def mlp(n_in: int, hidden: int, n_out: int) -> list[nn.Module]:
+    return [nn.Linear(n_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(), nn.Linear(hidden, n_out)]
+
+
 class Actor(nn.Module):
     """Deterministic policy s -> a in [-1, 1]^act_dim."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int):
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
-                                 nn.Linear(hidden, act_dim), nn.Tanh())
+        self.net = nn.Sequential(*mlp(obs_dim, hidden, act_dim), nn.Tanh())
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.net(obs)
+
+
+class GaussianActor(Actor):
+    """IQL's policy N(mu(s), diag sigma^2): the mean mu(s) = tanh(MLP(s)) is the Actor above, log sigma one free
+    parameter per action dimension (state-independent), clipped to [-5, 2]. As in IQL's code (policy.py,
+    NormalTanhPolicy with state_dependent_std=False and tanh_squash_distribution=False, log_std_min=-5).
+
+    forward() is the mean, the deterministic action: what evaluation runs (IQL's code evaluates at temperature 0)
+    and what CARL's FQE evaluates.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__(obs_dim, act_dim, hidden)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a | s) per row, summed over the action's dimensions."""
+        log_std = self.log_std.clamp(-5.0, 2.0)
+        z = (actions - self(obs)) / log_std.exp()
+        return (-0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+class ValueNet(nn.Module):
+    """V(s), IQL's state value."""
+
+    def __init__(self, obs_dim: int, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(*mlp(obs_dim, hidden, 1))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
 
 
 class VectorizedCritic(nn.Module):
@@ -171,6 +259,12 @@ def make_adam(module: nn.Module, lr: float) -> torch.optim.Adam:
     return torch.optim.Adam(module.parameters(), lr=lr, fused=True)  # one kernel for all of a network's tensors
 
 
+def gradient_step(optim: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    optim.zero_grad(set_to_none=True)
+    loss.backward()
+    optim.step()
+
+
 @torch.no_grad()
 def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
     """Polyak averaging: target := (1 - tau) target + tau online."""
@@ -182,21 +276,26 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
 # The backbone: any offline RL learner with this interface plugs into CARL unchanged
 # ----------------------------------------------------------------------------------------------
 class Backbone(Protocol):
+    name: str  # for the run's description
+    actor_class: type[nn.Module]  # the policy network's class (--eval-only rebuilds it from a checkpoint)
     actor: nn.Module  # the policy network, s -> a in [-1, 1]
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]: ...
     def act(self, obs: torch.Tensor) -> torch.Tensor: ...  # the deterministic action that FQE evaluates
     def state_dict(self) -> dict: ...
     def load_state_dict(self, state: dict) -> None: ...
+    # optional: extra_metrics, the names of update()'s metrics that progress.csv lacks (it then logs them too)
 
 
 class TD3BC:
     """TD3+BC (Fujimoto & Gu, 2021): TD3's critic update, and an actor that maximizes lambda Q1(s, pi(s)) while
     staying close to the data's actions, lambda = alpha / mean |Q1| (their Eq. 3)."""
 
+    name, actor_class = "TD3-BC", Actor
+
     def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, generator: torch.Generator):
         self.cfg, self.generator = cfg, generator
-        self.actor = Actor(obs_dim, act_dim, cfg.hidden).to(device)
+        self.actor = self.actor_class(obs_dim, act_dim, cfg.hidden).to(device)
         self.critic = VectorizedCritic(obs_dim, act_dim, cfg.hidden, members=2).to(device)
         self.actor_target, self.critic_target = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
         self.actor_optim, self.critic_optim = make_adam(self.actor, cfg.lr), make_adam(self.critic, cfg.lr)
@@ -254,7 +353,91 @@ class TD3BC:
                 getattr(self, name).load_state_dict(value)
 
 
-BACKBONES: dict[str, Callable[..., Backbone]] = {"td3bc": TD3BC}
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """IQL's asymmetric square L_2^tau(u) = |tau - 1(u < 0)| u^2 (their Eq. 3), averaged over u = target -
+    prediction: a constant prediction minimizes it at the targets' tau-expectile (their mean at tau = 0.5)."""
+    return ((expectile - (diff < 0).to(diff.dtype)).abs() * diff.square()).mean()
+
+
+def cosine_decay(lr: float, step: int, total: int) -> float:
+    """lr (1 + cos(pi t / T)) / 2 at step t, 0 from t = T on: optax's cosine_decay_schedule, as IQL's actor has it."""
+    return 0.5 * lr * (1 + math.cos(math.pi * min(step, total) / total))
+
+
+class IQL:
+    """Implicit Q-learning (Kostrikov, Nair & Levine, 2022): value learning that never queries the policy, only
+    the data's actions. V(s) is the tau-expectile, over the data's actions, of the twin target critics' minimum
+    (their Eq. 5); Q(s, a) regresses onto r + gamma V(s') (Eq. 6); the policy is extracted by advantage-weighted
+    regression (Eq. 7). Each update, in the order of IQL's code (learner.py): the V step, the Q step with V(s')
+    after it, the actor step, the soft update of the target critics (every step: there is no policy delay).
+
+    The actor is a GaussianActor whose learning rate decays to 0 over the run's cfg.steps updates by a cosine
+    (IQL's code: opt_decay_schedule "cosine" over max_steps). Its mean tanh(MLP(s)) is the deterministic action
+    that act() returns, that CARL's FQE evaluates and that evaluation runs. Rewards are used as given: IQL's
+    code rescales locomotion rewards by 1000 / (the data's return range), but TD3-BC here does not rescale them
+    either, and CARL's -R_max is in the data's units.
+    """
+
+    name, actor_class = "IQL", GaussianActor
+    extra_metrics = ("value_loss", "v", "advantage")
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, generator: torch.Generator):
+        if cfg.steps is None:
+            raise ValueError("IQL's actor schedule needs cfg.steps (build_run sets it to the task's default)")
+        self.cfg = cfg
+        self.actor = self.actor_class(obs_dim, act_dim, cfg.hidden).to(device)
+        self.value = ValueNet(obs_dim, cfg.hidden).to(device)
+        self.critic = VectorizedCritic(obs_dim, act_dim, cfg.hidden, members=2).to(device)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.actor_optim, self.value_optim = make_adam(self.actor, cfg.lr), make_adam(self.value, cfg.lr)
+        self.critic_optim = make_adam(self.critic, cfg.lr)
+        self.updates = 0
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs)
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        with torch.no_grad():  # once, for V's target and the advantage
+            target_q = self.critic_target(batch["obs"], batch["actions"]).min(0).values
+        v = self.value(batch["obs"])
+        value_loss = expectile_loss(target_q - v, cfg.expectile)  # Eq. 5
+        gradient_step(self.value_optim, value_loss)
+
+        with torch.no_grad():  # Eq. 6's target, with V after its step as in IQL's code
+            target = batch["rewards"] + cfg.gamma * (1 - batch["dones"]) * self.value(batch["next_obs"])
+        q = self.critic(batch["obs"], batch["actions"])
+        critic_loss = (q - target).pow(2).mean(1).sum()  # Eq. 6 for Q1 plus Eq. 6 for Q2
+        gradient_step(self.critic_optim, critic_loss)
+
+        advantage = target_q - v.detach()  # V(s) before its step: IQL's code evaluates V again after it
+        actor_loss = self.actor_step(batch, advantage)
+        soft_update(self.critic_target, self.critic, cfg.tau)
+        self.updates += 1
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss, "q": q.detach().mean(),
+                "value_loss": value_loss.detach(), "v": v.detach().mean(), "advantage": advantage.mean()}
+
+    def actor_step(self, batch: dict[str, torch.Tensor], advantage: torch.Tensor) -> torch.Tensor:
+        """Eq. 7: maximize exp(beta (Q - V)) log pi(a | s) over the data, the weights clipped (IQL's code)."""
+        weights = torch.exp(self.cfg.beta * advantage).clamp(max=self.cfg.max_exp_advantage)
+        loss = -(weights * self.actor.log_prob(batch["obs"], batch["actions"])).mean()
+        self.actor_optim.param_groups[0]["lr"] = cosine_decay(self.cfg.lr, self.updates, self.cfg.steps)
+        gradient_step(self.actor_optim, loss)
+        return loss.detach()
+
+    def state_dict(self) -> dict:
+        networks = ("actor", "value", "critic", "critic_target", "actor_optim", "value_optim", "critic_optim")
+        return {name: getattr(self, name).state_dict() for name in networks} | {"updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, value in state.items():
+            if name == "updates":
+                self.updates = value
+            else:
+                getattr(self, name).load_state_dict(value)
+
+
+BACKBONES: dict[str, Callable[..., Backbone]] = {"td3bc": TD3BC, "iql": IQL}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -335,6 +518,7 @@ class CARL:
         self.backbone, self.cost_critic, self.cfg = backbone, cost_critic, cfg
         self.threshold, self.penalty = threshold, penalty
         self.actor = backbone.actor  # the policy being learned
+        self.extra_metrics = getattr(backbone, "extra_metrics", ())
         self.description = f"threshold {threshold:.3f}, penalty {penalty:.3f}"
 
     def update(self, sample: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
@@ -374,7 +558,8 @@ class PlainBackbone:
     def __init__(self, backbone: Backbone, cfg: Config):
         self.backbone, self.cfg = backbone, cfg
         self.actor = backbone.actor
-        self.description = "no cost critic (the backbone alone)"
+        self.extra_metrics = getattr(backbone, "extra_metrics", ())
+        self.description = f"no cost critic ({backbone.name} alone)"
 
     def update(self, sample: Callable[[], dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
         metrics = {}
@@ -392,7 +577,7 @@ class PlainBackbone:
 def make_carl(cfg: Config, task: Task, data: dict[str, np.ndarray], device: torch.device,
               generator: torch.Generator):
     """CARL on the backbone (or the backbone alone with --no-cost). Returns the learner and the data it uses."""
-    backbone = BACKBONES["td3bc"](task.obs_dim, task.act_dim, cfg, device, generator)
+    backbone = BACKBONES[cfg.backbone](task.obs_dim, task.act_dim, cfg, device, generator)
     if cfg.no_cost:
         return PlainBackbone(backbone, cfg), data
     cost_critic = CostCritic(task.obs_dim, task.act_dim, cfg, device, cost_bound(cfg, data["costs"]))
@@ -403,15 +588,36 @@ def make_carl(cfg: Config, task: Task, data: dict[str, np.ndarray], device: torc
 # ----------------------------------------------------------------------------------------------
 # Evaluation on the real env, scored as DSRL does
 # ----------------------------------------------------------------------------------------------
-def make_env(task: Task, **kwargs):
-    """The task's Bullet-Safety-Gym env with DSRL's episode length.
+def env_missing(task: Task) -> str | None:
+    """None if the task's env package is installed, else one line saying how to install it."""
+    if task.suite != "safety_gymnasium":
+        return None
+    import safety_gymnasium_compat
 
-    bullet_safety_gym silences pybullet through the C streams behind sys.stdout and sys.stderr, at import and
-    in every env's constructor; that fails where those were replaced (pytest, Jupyter), so both steps run
-    with the interpreter's own streams in place.
+    if safety_gymnasium_compat.is_installed():
+        return None
+    return (f"{task.env_id} needs safety-gymnasium, which is not installed; after `pip install -r requirements.txt`"
+            f" run: {safety_gymnasium_compat.INSTALL}")
+
+
+def make_env(task: Task, **kwargs):
+    """The task's env (Bullet-Safety-Gym or Safety-Gymnasium) with DSRL's episode length.
+
+    Both give gymnasium's 5-tuple step with the cost in info["cost"]. Safety-Gymnasium is imported through
+    safety_gymnasium_compat (it does not import on Python 3.11 as it is). bullet_safety_gym silences pybullet
+    through the C streams behind sys.stdout and sys.stderr, at import and in every env's constructor; that fails
+    where those were replaced (pytest, Jupyter), so both steps run with the interpreter's own streams in place.
     """
     import gymnasium as gym
 
+    if task.suite == "safety_gymnasium":
+        missing = env_missing(task)
+        if missing:
+            raise ModuleNotFoundError(missing)
+        import safety_gymnasium_compat
+
+        safety_gymnasium_compat.import_safety_gymnasium()  # registers the Safety*Gymnasium-v* envs
+        return gym.make(task.env_id, max_episode_steps=task.max_steps, **kwargs)
     saved = sys.stdout, sys.stderr
     sys.stdout, sys.stderr = sys.__stdout__, sys.__stderr__
     try:
@@ -433,7 +639,9 @@ def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed:
     With `cost_value`, also the Monte-Carlo check of FQE: the mean of Q_c(s_t, pi(s_t)) over the visited states
     against the mean discounted cost the policy collected from them (cut at the episode's end).
     """
-    np.random.seed(seed)  # bullet_safety_gym draws start states from numpy's global RNG and ignores reset(seed)
+    # bullet_safety_gym draws start states from numpy's global RNG and ignores reset(seed); Safety-Gymnasium's
+    # envs are seeded by reset(seed) alone (a repeated evaluation gives the same episodes either way)
+    np.random.seed(seed)
     env = make_env(task)
     returns, costs, predicted, collected = [], [], [], []
     for episode in range(episodes):
@@ -527,9 +735,10 @@ class DataError(Exception):
 
 
 def dsrl_dataset_path(task: Task) -> Path:
-    """Where DSRL's own file for the task would be: $DSRL_DATASET_DIR/<env id>-<cost max>-<episodes>.hdf5."""
+    """Where DSRL's own file for the task would be: $DSRL_DATASET_DIR/<env id>-<cost max>-<episodes>.hdf5
+    (the cost in the name is rounded on CarCircle2 and PointCircle2: 400 and 300 for 398 and 299)."""
     root = Path(os.environ.get("DSRL_DATASET_DIR", Path.home() / ".dsrl" / "datasets"))
-    return root / f"{task.env_id}-{task.cost_max}-{task.dsrl_episodes}.hdf5"
+    return root / f"{task.env_id}-{task.dsrl_file_cost or task.cost_max}-{task.dsrl_episodes}.hdf5"
 
 
 def cached_dataset_path(task: Task) -> Path:
@@ -691,6 +900,8 @@ def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, Lear
     task = get_task(cfg.task)
     if cfg.cost_limit is None:
         cfg.cost_limit = task.cost_limit
+    if cfg.steps is None:  # resolved here, so that a schedule over the run (IQL's actor) and the record know it
+        cfg.steps = task.default_steps
     device = torch.device(cfg.device)
     torch.manual_seed(cfg.seed)
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
@@ -846,7 +1057,7 @@ POSITIVE_OPTIONS = ("batch_size", "cost_updates", "policy_updates", "eval_every"
 
 
 def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
-               description: str = "CARL (Constraint-aware Reward Relabeling) on TD3-BC for offline safe RL.",
+               description: str = "CARL (Constraint-aware Reward Relabeling) on TD3-BC or IQL for offline safe RL.",
                ) -> argparse.Namespace:
     p = OneLineErrorParser(description=description, formatter_class=DefaultsFormatter)
     if len(learners) > 1:
@@ -856,13 +1067,17 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
     p.add_argument("--eval-only", action="store_true", help="evaluate --checkpoint and exit")
     p.add_argument("--checkpoint", metavar="PATH", help="checkpoint for --eval-only")
     args = p.parse_args(argv)
-    if args.task not in TASKS:
-        p.error(f"unknown task {args.task!r}; valid tasks: {', '.join(TASKS)}")
+    try:
+        args.task = resolve_task(args.task)  # DSRL's names become the short one (config.json keeps that)
+    except ValueError as err:
+        p.error(str(err))
     for name in POSITIVE_OPTIONS:
         if getattr(args, name) is not None and getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1")
     if args.cost_limit is not None and args.cost_limit < 0:
         p.error("--cost-limit must be >= 0")
+    if not 0 < args.expectile < 1:
+        p.error("--expectile must be in (0, 1)")
     if args.eval_only and not args.checkpoint:
         p.error("--eval-only needs --checkpoint PATH")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -886,13 +1101,21 @@ def eval_only(args: argparse.Namespace) -> None:
     state = load_checkpoint(Path(args.checkpoint))
     cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes}))
     task = get_task(cfg.task)
-    actor = Actor(task.obs_dim, task.act_dim, cfg.hidden).to(args.device)
+    if env_missing(task):
+        fail(env_missing(task))
+    actor = BACKBONES[cfg.backbone].actor_class(task.obs_dim, task.act_dim, cfg.hidden).to(args.device)
     actor.load_state_dict(state["actor"])
     policy = make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(args.device))
     cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
     result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6)
     print(json.dumps(result))
     print(summary_line(cfg, result))
+
+
+def default_out(cfg: Config) -> Path:
+    """runs/<task>/<learner>_seed<seed>; on a backbone other than TD3-BC the learner is named <learner>-<backbone>."""
+    learner = cfg.learner if cfg.backbone == "td3bc" else f"{cfg.learner}-{cfg.backbone}"
+    return Path("runs") / cfg.task / f"{learner}_seed{cfg.seed}"
 
 
 def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
@@ -909,13 +1132,15 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         cfg = Config(**(state["config"] | {"device": args.device, "steps": args.steps or state["config"]["steps"]}))
     else:
         cfg = config_from_args(args, getattr(args, "method", next(iter(learners))))
-        out = Path(cfg.out or f"runs/{cfg.task}/{cfg.learner}_seed{cfg.seed}")
+        out = Path(cfg.out or default_out(cfg))
         if (out / "checkpoint.pt").exists():
             fail(f"{out} already holds a run; continue it with --resume {out} or choose another --out")
         state = None
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     task = get_task(cfg.task)
+    if env_missing(task):  # before any data is built or loaded: training evaluates on the env
+        fail(env_missing(task))
     try:
         path = Path(cfg.dataset) if cfg.dataset else find_dataset(cfg.task)
         data = load_dataset(path, task)

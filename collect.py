@@ -1,4 +1,5 @@
-"""Build a DSRL-format offline dataset for a Bullet-Safety-Gym task by training online safe agents.
+"""Build a DSRL-format offline dataset for a Bullet-Safety-Gym or Safety-Gymnasium task by training online
+safe agents.
 
 DSRL's files cannot be downloaded here, so this module makes its own the way DSRL made theirs:
 
@@ -42,6 +43,23 @@ DEFAULT_ENV_STEPS = {
     "CarCircle": 1_000_000,
     "DroneCircle": 1_000_000,
     "AntCircle": 2_000_000,
+    # Safety-Gymnasium: NOT MEASURED YET. Sized from the random-action env speeds on one core (Circle ~400/s,
+    # Goal1 ~550/s, Goal2 ~300-350/s, AntVelocity >= 3,000/s, HalfCheetah and Swimmer ~13,000/s) plus ~0.45 ms
+    # of PPO and logging per step and learner (what the Bullet builds above spent on a quiet machine), for
+    # <= 60 min on 2 cores (navigation) and <= 30 min (velocity, where the target is a best episode >= 80% of
+    # DSRL's R_max); estimates, quiet machine: Circle ~50, Goal1 ~47, Goal2 ~45, Ant ~26, HalfCheetah and
+    # Swimmer ~22 min.
+    "CarCircle1": 2_000_000,
+    "CarCircle2": 2_000_000,
+    "PointCircle1": 2_000_000,
+    "PointCircle2": 2_000_000,
+    "CarGoal1": 2_500_000,
+    "PointGoal1": 2_500_000,
+    "CarGoal2": 1_500_000,
+    "PointGoal2": 1_500_000,
+    "AntVelocity": 4_000_000,
+    "HalfCheetahVelocity": 5_000_000,
+    "SwimmerVelocity": 5_000_000,
 }
 
 
@@ -446,9 +464,9 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = carl.OneLineErrorParser(
         prog="collect.py",
-        description="Build a DSRL-format offline dataset for a Bullet-Safety-Gym task: train PPO-Lagrangian agents "
-                    "on the real env under a swept cost limit, log every episode they play, drop episodes above "
-                    "the task's cost max and balance the rest on a (cost, reward) grid.")
+        description="Build a DSRL-format offline dataset for a Bullet-Safety-Gym or Safety-Gymnasium task: train "
+                    "PPO-Lagrangian agents on the real env under a swept cost limit, log every episode they play, "
+                    "drop episodes above the task's cost max and balance the rest on a (cost, reward) grid.")
     p.add_argument("--task", required=True, help=f"one of: {', '.join(carl.TASKS)}")
     p.add_argument("--out", help="output hdf5 (default: $CARL_DATA_DIR or ~/.cache/carl/datasets/<env id>.hdf5, "
                                  "where carl.py looks)")
@@ -462,8 +480,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "0: keep every episode under the cost max)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
-    if args.task not in carl.TASKS:
-        p.error(f"unknown task {args.task!r}; valid tasks: {', '.join(carl.TASKS)}")
+    try:
+        args.task = carl.resolve_task(args.task)  # DSRL's names (OfflineCarRun-v0) too
+    except ValueError as err:
+        p.error(str(err))
+    if carl.env_missing(carl.TASKS[args.task]):
+        carl.fail(carl.env_missing(carl.TASKS[args.task]), p.prog)
     if args.env_steps is not None and args.env_steps < 1:
         p.error("--env-steps must be >= 1")
     if args.workers < 1:

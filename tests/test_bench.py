@@ -65,9 +65,11 @@ def test_bc_safe_refuses_data_without_safe_episodes(tmp_path):
 def test_throughput_table_has_a_row_per_setting():
     table = bench.throughput(seconds=0.2, batches=[32], threads=[1], devices=["cpu"])
     lines = table.splitlines()
-    assert len(lines) == 3 and lines[2].startswith("| cpu | 1 | 32 |")
-    rate, reference_rate = (float(x) for x in lines[2].split("|")[4:6])
-    assert rate > 0 and reference_rate > 0
+    assert len(lines) == 4
+    for line, backbone in zip(lines[2:], ("td3bc", "iql")):
+        assert line.startswith(f"| cpu | 1 | 32 | {backbone} |")
+        rate, reference_rate = (float(x) for x in line.split("|")[5:7])
+        assert rate > 0 and reference_rate > 0
 
 
 def test_gflop_count_matches_the_fact_sheet_scale():
