@@ -593,6 +593,14 @@ def measure_rate(fn, seconds: float, warmup: int = 5) -> float:
     return count / (time.perf_counter() - start)
 
 
+def measure_pair(ours, theirs, seconds: float, rounds: int = 10) -> tuple[float, float, float]:
+    """Updates/s of both, timed in `rounds` alternating slices, and the median of the per-round ratios: on a
+    shared or throttled machine the speed drifts over seconds, and alternating cancels that drift from the ratio."""
+    rates = np.array([[measure_rate(fn, seconds / (2 * rounds), warmup=2) for fn in (ours, theirs)]
+                      for _ in range(rounds)])
+    return float(np.median(rates[:, 0])), float(np.median(rates[:, 1])), float(np.median(rates[:, 0] / rates[:, 1]))
+
+
 def synthetic_car_run_data(n: int = 10_000) -> dict[str, np.ndarray]:
     """Random transitions with CarRun's shapes: the throughput measurements need shapes, not a real dataset."""
     task, rng = carl.TASKS["CarRun"], np.random.default_rng(0)
@@ -632,10 +640,10 @@ def throughput(seconds: float, batches: list[int], threads: list[int], devices: 
                         reference(sample())
                         sync()
 
-                    rate, ref_rate = measure_rate(ours, seconds), measure_rate(theirs, seconds)
+                    rate, ref_rate, ratio = measure_pair(ours, theirs, 2 * seconds)
                     gflops = rate * update_gflop(batch, task.obs_dim, task.act_dim, cfg.hidden, backbone)
                     lines.append(f"| {device} | {thread_count if device == 'cpu' else '-'} | {batch} | {backbone} | "
-                                 f"{rate:.1f} | {ref_rate:.1f} | {rate / ref_rate:.2f}x | {gflops:.1f} | {peak:.1f} | "
+                                 f"{rate:.1f} | {ref_rate:.1f} | {ratio:.2f}x | {gflops:.1f} | {peak:.1f} | "
                                  f"{100 * gflops / peak:.0f}% |")
                     print(lines[-1], flush=True)
     return "\n".join(lines)
@@ -695,7 +703,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md and plots")
     p.add_argument("--throughput", action="store_true", help="measure updates/s and exit")
     p.add_argument("--profile", action="store_true", help="profile 50 CARL updates at batch 512 and exit")
-    p.add_argument("--seconds", type=float, default=5.0, help="--throughput: time per measurement")
+    p.add_argument("--seconds", type=float, default=5.0, help="--throughput: seconds per implementation and cell, in 10 alternating slices")
     p.add_argument("--batches", nargs="+", type=int, default=[512, 256], help="--throughput: batch sizes")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="--throughput: CPU thread counts")
     args = p.parse_args(argv)

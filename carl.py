@@ -225,7 +225,8 @@ class VectorizedCritic(nn.Module):
     Shapes: obs (batch, obs_dim) and actions (batch, act_dim) -> Q (members, batch). The weights of layer l are
     one (members, fan_in, fan_out) tensor, so the twin critics of TD3 cost one matmul per layer, not two.
     `first_only` evaluates member 0 alone (TD3-BC's actor uses Q1). `frozen` detaches the weights, so an actor
-    loss back-propagates into the actions only. `layer_norm` puts a LayerNorm after each hidden layer.
+    loss back-propagates into the actions only. `layer_norm` puts a LayerNorm after each hidden layer (its scale
+    and shift shared by the members, so that it is one fused kernel; CARL's cost critic has one member).
     """
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, members: int, layer_norm: bool = False):
@@ -237,9 +238,9 @@ class VectorizedCritic(nn.Module):
             self.weights.append(nn.Parameter(torch.empty(members, fan_in, fan_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(torch.empty(members, 1, fan_out).uniform_(-bound, bound)))
         self.layer_norm = layer_norm
-        if layer_norm:  # per member and hidden layer: (2, members, 1, hidden)
-            self.norm_scales = nn.Parameter(torch.ones(2, members, 1, hidden))
-            self.norm_shifts = nn.Parameter(torch.zeros(2, members, 1, hidden))
+        if layer_norm:  # per hidden layer: (2, hidden)
+            self.norm_scales = nn.Parameter(torch.ones(2, hidden))
+            self.norm_shifts = nn.Parameter(torch.zeros(2, hidden))
 
     def forward(self, obs: torch.Tensor, actions: torch.Tensor, first_only: bool = False,
                 frozen: bool = False) -> torch.Tensor:
@@ -249,7 +250,10 @@ class VectorizedCritic(nn.Module):
         for layer in range(2):
             x = torch.baddbmm(use(self.biases[layer]), x, use(self.weights[layer]))
             if self.layer_norm:
-                x = F.layer_norm(x, x.shape[-1:]) * use(self.norm_scales[layer]) + use(self.norm_shifts[layer])
+                scale, shift = self.norm_scales[layer], self.norm_shifts[layer]
+                if frozen:
+                    scale, shift = scale.detach(), shift.detach()
+                x = F.layer_norm(x, x.shape[-1:], scale, shift)
             x = F.relu(x)
         # the 256 -> 1 output layer as multiply-and-sum: a batched matmul with one output column is slow on CPU
         return (x * use(self.weights[2]).transpose(1, 2)).sum(-1) + use(self.biases[2]).squeeze(-1)
