@@ -22,9 +22,7 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -152,60 +150,77 @@ def finished(run_dir: Path, steps: int) -> bool:
     return path.exists() and json.loads(path.read_text())["steps"] >= steps
 
 
-class Sweep:
-    """Runs the specs in parallel subprocesses; Ctrl-C stops them (each saves a checkpoint first)."""
+def last_line(path: Path) -> str:
+    lines = [line for line in path.read_text(errors="replace").replace("\r", "\n").splitlines() if line.strip()]
+    return lines[-1].strip() if lines else ""
 
-    def __init__(self, workers: int):
-        self.workers = workers
-        self.running: set[subprocess.Popen] = set()
-        self.lock = threading.Lock()
-        self.stopping = False
 
-    def run_one(self, command: list[str], out: Path) -> int:
-        out.mkdir(parents=True, exist_ok=True)
-        with (out / "stdout.log").open("a") as log:
-            with self.lock:
-                if self.stopping:
-                    return -1
-                proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
-                                        start_new_session=True)  # Ctrl-C reaches it through us, once
-                self.running.add(proc)
-            code = proc.wait()
-            with self.lock:
-                self.running.discard(proc)
-        return code
+def run_command(command: list[str], out: str) -> tuple[int, str]:
+    """One run as a subprocess, its output appended to <out>/stdout.log; returns its exit code and last line.
 
-    def run(self, jobs: list[tuple[RunSpec, list[str], Path]]) -> list[RunSpec]:
-        from tqdm import tqdm
-
-        failed = []
-        bar = tqdm(total=len(jobs), desc="runs", unit="run", dynamic_ncols=True)
-        pool = ThreadPoolExecutor(self.workers)
-        futures = {pool.submit(self.run_one, command, out): (spec, out) for spec, command, out in jobs}
+    This is the body of a Ray task. Cancelling the task raises KeyboardInterrupt here, which is passed on to the
+    run as SIGINT, so the run saves its checkpoint before it exits."""
+    log_path = Path(out) / "stdout.log"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    with log_path.open("a") as log:
+        proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         try:
-            for future in futures:
-                spec, out = futures[future]
-                if future.result() != 0:
-                    failed.append(spec)
-                    tqdm.write(f"failed: {spec} (see {out / 'stdout.log'})")
-                bar.update()
+            code = proc.wait()
         except KeyboardInterrupt:
-            with self.lock:
-                self.stopping = True
-                for proc in self.running:
-                    proc.send_signal(signal.SIGINT)
-            pool.shutdown(wait=True, cancel_futures=True)
-            bar.close()
-            print("\ninterrupted: running runs saved checkpoints; rerun the same command to continue", file=sys.stderr)
-            raise SystemExit(130)
-        pool.shutdown()
+            proc.send_signal(signal.SIGINT)
+            proc.wait()
+            raise
+    return code, last_line(log_path)
+
+
+def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, workers: int,
+              gpus_per_run: float) -> list[tuple[RunSpec, str]]:
+    """Run every job as a Ray task of 1 CPU (and `gpus_per_run` GPU): on a local Ray instance of `workers` CPUs,
+    or on the cluster at `address` ("auto": the one this machine belongs to). Returns the failed runs with the
+    last line of their output. Ctrl-C or SIGTERM cancels the tasks; each running run saves a checkpoint."""
+    import warnings
+
+    import ray
+    from tqdm import tqdm
+
+    # Ray warns that it will stop hiding GPUs from tasks that ask for none; hiding them is what a CPU run wants
+    warnings.filterwarnings("ignore", message=".*RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO.*", category=FutureWarning)
+    ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
+             log_to_driver=False, configure_logging=False)
+    remote_run = ray.remote(num_cpus=1, num_gpus=gpus_per_run, max_retries=0)(run_command)
+    pending = {remote_run.remote(command, str(out)): spec for spec, command, out in jobs}
+    failed = []
+    bar = tqdm(total=len(jobs), desc="runs", unit="run", dynamic_ncols=True)
+    previous_handler = signal.signal(signal.SIGTERM, carl.raise_terminated)
+    try:
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            spec = pending.pop(ref)
+            try:
+                code, last = ray.get(ref)
+            except ray.exceptions.RayError as err:
+                code, last = -1, str(err).strip().splitlines()[-1]
+            if code != 0:
+                failed.append((spec, last))
+                bar.write(f"failed: {spec.task} {spec.method} seed {spec.seed} kappa {spec.cost_limit:g}: {last}",
+                          file=sys.stderr)
+            bar.update()
+    except (KeyboardInterrupt, carl.Terminated):
+        for ref in pending:
+            ray.cancel(ref)  # a KeyboardInterrupt inside each task: its run gets SIGINT and saves a checkpoint
+        ray.wait(list(pending), num_returns=len(pending), timeout=120)
+        print("\ninterrupted: running runs saved checkpoints; rerun the same command to continue", file=sys.stderr)
+        raise SystemExit(130)
+    finally:
+        signal.signal(signal.SIGTERM, previous_handler)
         bar.close()
-        return failed
+        ray.shutdown()
+    return failed
 
 
 # ---------------------------------------------------------------------------------------------- results
 RESULT_FIELDS = ["task", "method", "cost_limit", "seed", "steps", "norm_reward", "norm_cost", "safe", "return", "cost",
-                 "eval_episodes", "train_time_s", "dataset", "data_source"]
+                 "eval_episodes", "train_time_s", "dataset", "dataset_sha256", "data_source"]
 
 
 def collect_results(root: Path) -> list[dict]:
@@ -220,7 +235,8 @@ def collect_results(root: Path) -> list[dict]:
             "seed": result["seed"], "steps": result["steps"], "norm_reward": result["norm_reward_mean"],
             "norm_cost": result["norm_cost_mean"], "safe": result["safe"], "return": result["return_mean"],
             "cost": result["cost_mean"], "eval_episodes": result["episodes"],
-            "train_time_s": float(progress[-1]["time_s"]) if progress else "", "dataset": config["dataset"],
+            "train_time_s": float(progress[-1]["time_s"]) if progress else "",
+            "dataset": Path(config["dataset"]).name, "dataset_sha256": config.get("dataset_sha256", ""),
             "data_source": describe_data(Path(config["dataset"])),
         })
     return rows
@@ -699,7 +715,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--dataset", action="append", default=[], metavar="TASK=PATH",
                    help="the task's dataset file (default: carl.py's lookup, which may build it)")
     p.add_argument("--out", type=Path, help="sweep directory (default: bench_runs/<preset>)")
-    p.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="parallel runs (default: cores)")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="parallel runs on the local Ray instance (default: cores); ignored with --ray")
+    p.add_argument("--ray", metavar="ADDRESS", help="join a running Ray cluster (auto: the one this machine belongs to; "
+                                                    "default: start a local Ray instance)")
+    p.add_argument("--gpus-per-run", type=float, default=0.0, help="GPU share each run asks Ray for (default: 0)")
     p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md and plots")
     p.add_argument("--throughput", action="store_true", help="measure updates/s and exit")
     p.add_argument("--profile", action="store_true", help="profile 50 CARL updates at batch 512 and exit")
@@ -717,6 +737,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in args.methods:
         if name not in METHODS:
             p.error(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+    if args.gpus_per_run < 0:
+        p.error("--gpus-per-run must be >= 0")
     if args.workers < 1:
         p.error("--workers must be >= 1")
     return args
@@ -755,9 +777,10 @@ def main(argv=None) -> None:
                      s.directory(root)) for s in specs if not finished(s.directory(root), steps or carl.TASKS[s.task].default_steps)]
         except carl.DataError as err:
             carl.fail(str(err))
+        where = f"the Ray cluster at {args.ray}" if args.ray else f"a local Ray instance of {args.workers} CPUs"
         print(f"{len(specs)} runs in the sweep, {len(specs) - len(jobs)} already finished, {len(jobs)} to run "
-              f"with {args.workers} workers; writing to {root}", file=sys.stderr)
-        failed = Sweep(args.workers).run(jobs)
+              f"on {where}; writing to {root}", file=sys.stderr)
+        failed = run_sweep(jobs, args.ray, args.workers, args.gpus_per_run) if jobs else []
         if failed:
             print(f"{len(failed)} runs failed; rerun to retry them", file=sys.stderr)
     rows = write_results(root, note)

@@ -15,6 +15,7 @@ import argparse
 import copy
 import csv
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -842,6 +843,15 @@ def write_atomic(path: Path, write: Callable[[Path], None]) -> None:
         raise
 
 
+def file_sha256(path: Path) -> str:
+    """The file's content hash: results name their dataset by it, so runs on different machines compare."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
 def save_atomic(obj, path: Path) -> None:
     write_atomic(path, lambda tmp: torch.save(obj, tmp))
 
@@ -1156,7 +1166,7 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         run = build_run(cfg, data, learners)
     except ValueError as err:
         fail(str(err))
-    write_json(dataclasses.asdict(cfg), out / "config.json")
+    write_json(dataclasses.asdict(cfg) | {"dataset_sha256": file_sha256(path)[:12]}, out / "config.json")
     if state is not None:
         run.restore(state)
     print(f"{cfg.task}: {run.buffer.size} transitions from {path}; kappa {cfg.cost_limit}, {cfg.learner}: "

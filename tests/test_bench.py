@@ -93,3 +93,54 @@ def test_tables_name_their_data_source(tmp_path):
     assert bench.describe_data(unsafe) == ("the episodes with episode cost > 5 of the file built here by collect.py "
                                            "(seed 3, 4000 env steps)")
     assert bench.describe_data(dsrl) == "SafetyCarRun-v0-40-651.hdf5 (DSRL's file)"
+
+
+# ---------------------------------------------------------------------------------------------- Ray sweeps
+def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, capsys):
+    """BC-Safe fails on data without a safe episode; the sweep names it with its error line and CARL still finishes."""
+    dataset = write_dataset(tmp_path / "unsafe.hdf5", costs=np.ones(600))
+    out = tmp_path / "sweep"
+    bench.main(["--preset", "smoke", "--methods", "CARL", "BC-Safe", "--cost-limits", "--dataset", f"CarRun={dataset}",
+                "--out", str(out), "--steps", "50", "--workers", "2"])
+    err = capsys.readouterr().err
+    assert "failed: CarRun BC-Safe seed 10 kappa 5: " in err and "no episode in the data has cost <= 5" in err
+    assert "1 runs failed" in err
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert [r["method"] for r in rows] == ["CARL"]
+    assert rows[0]["dataset"] == "unsafe.hdf5" and len(rows[0]["dataset_sha256"]) == 12
+
+
+def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path):
+    """Ctrl-C on the sweep cancels its Ray tasks; each run saves a checkpoint; the same command then finishes it."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    dataset = write_dataset(tmp_path / "tiny.hdf5")
+    out = tmp_path / "sweep"
+    sweep = [sys.executable, str(bench.ROOT / "bench.py"), "--preset", "smoke", "--methods", "CARL", "TD3-BC",
+             "--cost-limits", "--dataset", f"CarRun={dataset}", "--out", str(out), "--workers", "2"]
+    proc = subprocess.Popen([*sweep, "--steps", "20000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    checkpoints = [out / "CarRun" / method / "kappa5" / "seed10" / "checkpoint.pt" for method in ("CARL", "TD3-BC")]
+    deadline = time.time() + 240
+    while not all(path.exists() for path in checkpoints) and time.time() < deadline:
+        time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, stderr = proc.communicate(timeout=180)
+    assert proc.returncode == 130, stderr
+    steps = [torch_load_step(path) for path in checkpoints]
+    assert all(100 <= step < 20000 for step in steps), steps
+    # the same sweep with a shorter budget, so that the interrupted runs resume and finish at once
+    finished = subprocess.run([*sweep, "--steps", "400"], capture_output=True, text=True, timeout=300)
+    assert finished.returncode == 0, finished.stderr
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert sorted(r["method"] for r in rows) == ["CARL", "TD3-BC"]
+    again = subprocess.run([*sweep, "--steps", "400"], capture_output=True, text=True, timeout=300)
+    assert "2 already finished, 0 to run" in again.stderr
+
+
+def torch_load_step(path):
+    import torch
+
+    return torch.load(path, weights_only=False)["step"]
