@@ -7,9 +7,9 @@
 
 (--preset paper is the paper's protocol; listing the eight tasks above runs all of them.)
 
-A sweep runs every (task, method, seed, cost limit) in its own directory under --out, in parallel processes
-(one torch thread each); finished runs are skipped and interrupted ones resumed, so rerunning a sweep
-continues it. Results: results.csv (a row per run), table.md (laid out like the paper's Table 1, and with
+A sweep runs every (task, method, seed, cost limit) in its own directory under --out, each as a Ray task of
+1 CPU (one torch thread) on a local Ray instance or, with --ray, on a cluster; finished runs are skipped and
+interrupted ones resumed, so rerunning a sweep continues it. Results: results.csv (a row per run), table.md (laid out like the paper's Table 1, and with
 IQL runs (--methods IQL CARL-IQL) Table 2's comparison of the two backbones), and PNGs.
 """
 from __future__ import annotations
