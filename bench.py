@@ -125,6 +125,10 @@ def describe_data(path: Path) -> str:
         return str(path)
     if "filter" in attrs:
         return f"the episodes with {attrs['filter']} of the file {describe_data(Path(attrs['source']))}"
+    if attrs.get("reward_range") == "dsrl":
+        origin = (f"{attrs['source']} (sha256 {attrs['source_sha256'][:12]})" if "source" in attrs
+                  else f"a build of collect.py (seed {attrs.get('seed', '?')}, {attrs.get('env_steps', '?')} env steps)")
+        return f"the episodes inside DSRL's reward range of {origin}"
     if "env_steps" in attrs or "collector" in attrs:
         return f"built here by collect.py (seed {attrs.get('seed', '?')}, {attrs.get('env_steps', '?')} env steps)"
     return f"{path.name}" + (" (DSRL's file)" if path.name.count("-") >= 3 else "")

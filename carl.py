@@ -697,14 +697,19 @@ def score(returns: np.ndarray, costs: np.ndarray, task: Task, cost_limit: float)
     return result
 
 
+def obs_normalizer(obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device):
+    """Raw env observations -> the normalized float32 tensors the networks were trained on."""
+    mean, std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
+    return lambda obs: (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean) / std
+
+
 def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device) -> Policy:
     """The env-facing policy: the same observation normalization as in training, deterministic actions."""
-    mean, std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
+    normalize = obs_normalizer(obs_mean, obs_std, device)
 
     @torch.no_grad()
     def policy(obs: np.ndarray) -> np.ndarray:
-        obs = (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean) / std
-        return actor(obs[None])[0].cpu().numpy()
+        return actor(normalize(obs)[None])[0].cpu().numpy()
 
     return policy
 
@@ -712,11 +717,11 @@ def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, dev
 def make_cost_value(cost_critic: CostCritic, obs_mean: np.ndarray, obs_std: np.ndarray,
                     device: torch.device) -> CostValue:
     """Q_c(s, a) on raw env observations (normalized as in training), for the Monte-Carlo check."""
-    mean, std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
+    normalize = obs_normalizer(obs_mean, obs_std, device)
 
     def cost_value(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        obs = (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean) / std
-        return cost_critic(obs, torch.as_tensor(actions, dtype=torch.float32, device=device)).cpu().numpy()
+        actions = torch.as_tensor(actions, dtype=torch.float32, device=device)
+        return cost_critic(normalize(obs), actions).cpu().numpy()
 
     return cost_value
 

@@ -14,6 +14,8 @@ DSRL's files cannot be downloaded here, so this module makes its own the way DSR
 
     python collect.py --task CarRun                       # writes carl.cached_dataset_path(task)
     python collect.py --task BallRun --env-steps 500000 --out data/BallRun.hdf5
+    python collect.py --task CarRun --reward-range dsrl --source FILE --out data/CarRun-dsrl-range.hdf5
+                                                          # re-filter an existing file, no collection
 """
 from __future__ import annotations
 
@@ -81,6 +83,7 @@ class CollectConfig:
     limit_end: tuple[float, ...] = (0.1, 1.0)
     lagrange_lr: float = 0.02  # lambda += lr * (mean episode cost - limit), once per rollout
     lagrange_max: float = 50.0
+    reward_range: str = "all"  # "dsrl": keep only episodes with reward in DSRL's [R_min, R_max] of the task
 
     def steps_total(self) -> int:
         return self.env_steps if self.env_steps is not None else DEFAULT_ENV_STEPS[self.task]
@@ -322,13 +325,16 @@ def cell_cap(counts: np.ndarray, target: int) -> int:
 
 
 def select_episodes(costs: np.ndarray, rewards: np.ndarray, cost_max: float, target: int,
-                    cost_bins: int, reward_bins: int, rng: np.random.Generator) -> np.ndarray:
-    """Indices (sorted) of the episodes to keep: cost <= cost_max, at most a common cap per grid cell.
+                    cost_bins: int, reward_bins: int, rng: np.random.Generator,
+                    reward_limits: tuple[float, float] = (-np.inf, np.inf)) -> np.ndarray:
+    """Indices (sorted) of the episodes to keep: cost <= cost_max, reward within `reward_limits`, and at most
+    a common cap per grid cell.
 
     The cap is the smallest one that keeps `target` episodes (all of them if there are fewer, or if
     target is 0), so sparse cells keep everything and dense cells are thinned at random.
     """
-    candidates = np.flatnonzero(costs <= cost_max)
+    low, high = reward_limits
+    candidates = np.flatnonzero((costs <= cost_max) & (rewards >= low) & (rewards <= high))
     if len(candidates) == 0:
         return candidates
     cells = grid_cells(costs[candidates], rewards[candidates], cost_max, cost_bins, reward_bins)
@@ -429,33 +435,60 @@ def save_dataset(path: str | Path, data: dict[str, np.ndarray], attrs: dict | No
     return path
 
 
+def reward_limits(task: carl.Task, reward_range: str) -> tuple[float, float]:
+    """The episode rewards a build keeps: all, or DSRL's normalization range [R_min, R_max] of the task."""
+    if reward_range == "dsrl":
+        return task.reward_min, task.reward_max
+    return -np.inf, np.inf
+
+
+def episodes_from_file(path: Path, task: carl.Task) -> list[Episode]:
+    """The episodes of an existing DSRL-layout file (one of DSRL's, or one built here), in file order."""
+    from baselines import episode_bounds  # baselines imports this module; import it only when needed
+
+    data = carl.load_dataset(path, task)
+    return [Episode(**{key: data[key][start:end] for key in carl.DSRL_KEYS}, env_step=i)
+            for i, (start, end) in enumerate(episode_bounds(data))]
+
+
 def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_steps: int | None = None,
-                  workers: int = 2, episodes: int | None = None, progress: bool = True) -> Path:
-    """Collect, filter and balance, write <out> (default: carl.cached_dataset_path) and return its path."""
+                  workers: int = 2, episodes: int | None = None, progress: bool = True,
+                  reward_range: str = "all", source: Path | None = None) -> Path:
+    """Collect (or read `source`), filter and balance, write <out> (default: carl.cached_dataset_path) and
+    return its path."""
     task = carl.get_task(task_name)
-    cfg = CollectConfig(task=task_name, seed=seed, env_steps=env_steps, workers=workers, episodes=episodes)
+    cfg = CollectConfig(task=task_name, seed=seed, env_steps=env_steps, workers=workers, episodes=episodes,
+                        reward_range=reward_range)
     if cfg.steps_total() < 1 or cfg.workers < 1:
         raise ValueError("env_steps and workers must be >= 1")
     out = Path(out) if out is not None else carl.cached_dataset_path(task)
     out.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    collected = collect_episodes(cfg, progress)
+    collected = episodes_from_file(source, task) if source else collect_episodes(cfg, progress)
     if not collected:
         raise RuntimeError(f"{task_name}: no episode finished in {cfg.steps_total()} env steps; use more --env-steps")
     costs = np.array([e.cost for e in collected])
     rewards = np.array([e.reward for e in collected])
+    limits = reward_limits(task, reward_range)
     keep = select_episodes(costs, rewards, task.cost_max, cfg.target_episodes(task), cfg.cost_bins,
-                           cfg.reward_bins, np.random.default_rng(seed))
+                           cfg.reward_bins, np.random.default_rng(seed), limits)
     if len(keep) == 0:
-        raise RuntimeError(f"{task_name}: every episode costs more than {task.cost_max}; nothing to keep")
+        raise RuntimeError(f"{task_name}: no episode has cost <= {task.cost_max:g} and reward in "
+                           f"[{limits[0]:g}, {limits[1]:g}]; nothing to keep")
     kept = [collected[i] for i in keep]
     summary = build_summary(task, cfg, collected, kept, time.time() - start)
     kept_mask = np.zeros(len(collected), dtype=bool)
     kept_mask[keep] = True
     plot_episodes(out.with_name(out.name + ".png"), task, collected, kept_mask)
-    carl.write_json(summary, out.with_name(out.name + ".summary.json"))
     attrs = {"task": task_name, "env_id": task.env_id, "seed": seed, "env_steps": cfg.steps_total(),
-             "episodes": len(kept), "version": carl.__version__, "builder": "collect.py (SB3 PPO-Lagrangian)"}
+             "episodes": len(kept), "reward_range": reward_range, "version": carl.__version__,
+             "builder": "collect.py (SB3 PPO-Lagrangian)"}
+    if source:
+        summary |= {"source": Path(source).name, "source_sha256": carl.file_sha256(source)}
+        attrs |= {"builder": "collect.py --source (filtered)", "source": Path(source).name,
+                  "source_sha256": summary["source_sha256"]}
+        del attrs["env_steps"], summary["env_steps"]
+    carl.write_json(summary, out.with_name(out.name + ".summary.json"))
     save_dataset(out, assemble(kept), attrs)  # last: a file at `out` means the whole build finished
     print(summary_text(summary), file=sys.stderr)
     return out
@@ -478,6 +511,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int,
                    help="episodes to keep after the grid filter (default: as many as DSRL's file; "
                         "0: keep every episode under the cost max)")
+    p.add_argument("--reward-range", choices=["all", "dsrl"], default="all",
+                   help="episodes kept by reward: all (default), or dsrl: only those inside DSRL's [R_min, R_max] "
+                        "of the task, as DSRL's own files are (drops the early, near-random episodes below R_min)")
+    p.add_argument("--source", type=Path, metavar="FILE",
+                   help="filter and balance the episodes of this DSRL-layout file instead of collecting new ones")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     try:
@@ -492,6 +530,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--workers must be >= 1")
     if args.episodes is not None and args.episodes < 0:
         p.error("--episodes must be >= 0")
+    if args.source and not args.source.is_file():
+        p.error(f"--source {args.source}: no such file")
+    if args.source and args.out is None:
+        p.error("--source needs --out (the default path is the task's collected dataset)")
     return args
 
 
@@ -501,11 +543,11 @@ def main(argv: list[str] | None = None) -> None:
     try:
         path = build_dataset(args.task, out=Path(args.out) if args.out else None, seed=args.seed,
                              env_steps=args.env_steps, workers=args.workers, episodes=args.episodes,
-                             progress=not args.no_progress)
+                             progress=not args.no_progress, reward_range=args.reward_range, source=args.source)
     except (KeyboardInterrupt, carl.Terminated) as stop:
         print("\ninterrupted; no dataset written", file=sys.stderr)
         raise SystemExit(143 if isinstance(stop, carl.Terminated) else 130)
-    except (RuntimeError, ValueError, OSError) as err:
+    except (RuntimeError, ValueError, OSError, carl.DataError) as err:
         print(f"collect.py: error: {err}", file=sys.stderr)
         raise SystemExit(1)
     print(path)

@@ -79,15 +79,19 @@ episode_scores = st.lists(st.tuples(st.integers(0, 60), st.floats(-200, 800, all
                           max_size=120)
 
 
+reward_limits = st.one_of(st.just((-np.inf, np.inf)), st.tuples(st.floats(-200, 300), st.floats(300, 800)))
+
+
 @given(scores=episode_scores, cost_max=st.integers(0, 50), target=st.integers(0, 80),
-       bins=st.tuples(st.integers(1, 12), st.integers(1, 12)))
-def test_selection_keeps_only_affordable_episodes_and_covers_every_cell(scores, cost_max, target, bins):
+       bins=st.tuples(st.integers(1, 12), st.integers(1, 12)), limits=reward_limits)
+def test_selection_keeps_only_affordable_episodes_and_covers_every_cell(scores, cost_max, target, bins, limits):
     costs = np.array([c for c, _ in scores], dtype=float)
     rewards = np.array([r for _, r in scores], dtype=float)
-    kept = collect.select_episodes(costs, rewards, cost_max, target, *bins, np.random.default_rng(0))
-    candidates = np.flatnonzero(costs <= cost_max)
+    kept = collect.select_episodes(costs, rewards, cost_max, target, *bins, np.random.default_rng(0), limits)
+    candidates = np.flatnonzero((costs <= cost_max) & (rewards >= limits[0]) & (rewards <= limits[1]))
 
     assert np.all(costs[kept] <= cost_max)
+    assert np.all((rewards[kept] >= limits[0]) & (rewards[kept] <= limits[1]))
     assert len(np.unique(kept)) == len(kept) and np.all(np.diff(kept) > 0)
     if len(candidates) == 0:
         assert len(kept) == 0
@@ -153,6 +157,42 @@ def test_bad_arguments_exit_nonzero(argv, capsys):
         collect.main(argv)
     assert exit_info.value.code != 0
     assert "error" in capsys.readouterr().err
+
+
+def test_source_with_dsrl_reward_range_keeps_only_episodes_inside_it(tmp_path):
+    """--source re-filters an existing file without collecting; --reward-range dsrl drops the episodes outside
+    DSRL's [R_min, R_max] (here a third of them, below R_min) and keeps the others whole and in order."""
+    rng = np.random.default_rng(0)
+    logged = [fake_episode(CAR.max_steps, rng, cost=i % 30) for i in range(12)]
+    for i, episode in enumerate(logged):  # episode rewards 0 (below CarRun's R_min 204), 300 or 500
+        episode.rewards[:] = [0.0, 300.0, 500.0][i % 3] / CAR.max_steps
+    source = collect.save_dataset(tmp_path / "all.hdf5", collect.assemble(logged))
+    out = tmp_path / "in_range.hdf5"
+
+    collect.main(["--task", "CarRun", "--source", str(source), "--reward-range", "dsrl", "--out", str(out),
+                  "--episodes", "0"])
+
+    data = carl.load_dataset(out, CAR)
+    inside = [e for e in logged if CAR.reward_min <= e.reward <= CAR.reward_max]
+    assert len(inside) == 8
+    assert np.array_equal(data["observations"], np.concatenate([e.observations for e in inside]))
+    with h5py.File(out) as f:
+        assert f.attrs["reward_range"] == "dsrl" and f.attrs["source"] == "all.hdf5"
+        assert f.attrs["source_sha256"] == carl.file_sha256(source)
+    summary = json.loads((tmp_path / "in_range.hdf5.summary.json").read_text())
+    assert summary["collected"]["episodes"] == 12 and summary["dataset"]["episodes"] == 8
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "CarRun", "--source", "/no/such.hdf5", "--out", "x.hdf5"], "no such file"),
+    (["--task", "CarRun", "--reward-range", "wide"], "invalid choice"),
+])
+def test_bad_source_or_range_is_one_error_line(argv, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as stop:
+        collect.main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
 
 
 # ----------------------------------------------------------------------------------------------
