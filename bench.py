@@ -705,6 +705,58 @@ def matmul_peak(batch: int, hidden: int, device: str) -> float:
     return measure_rate(step, 1.0) * 10 * 2 * batch * hidden * hidden / 1e9
 
 
+def lockstep_episodes(policy: carl.EnvPolicy, task: carl.Task, seeds: list[int]) -> list[float]:
+    """The alternative to worker processes, for --eval-speed: one env per seed, all stepped in lockstep in this
+    process with one batched policy forward per step. Returns the episode returns."""
+    import torch
+
+    envs = [carl.make_env(task) for _ in seeds]
+    obs = [env.reset(seed=seed)[0] for env, seed in zip(envs, seeds)]
+    returns, running = [0.0] * len(seeds), list(range(len(seeds)))
+    while running:
+        with torch.no_grad():
+            actions = policy.actor(policy.normalize(np.stack([obs[i] for i in running]))).cpu().numpy()
+        still = []
+        for i, action in zip(running, actions):
+            obs[i], reward, terminated, truncated, _ = envs[i].step(action)
+            returns[i] += float(reward)
+            if not (terminated or truncated):
+                still.append(i)
+        running = still
+    return returns
+
+
+def evaluation_speed(tasks: list[str], episodes: int = 20, workers: int = 2) -> str:
+    """Seconds of one evaluation (an untrained actor, the Monte-Carlo check in the loop), played in one process,
+    by `workers` processes, and in lockstep envs (no Monte-Carlo check), with the share of a default run (21
+    evaluations) each takes beside 200k updates at 79 updates/s."""
+    import torch
+
+    lines = [f"| task | {episodes} episodes, 1 process (s) | share of a run | {workers} processes (s) | share | "
+             f"lockstep envs, 1 process (s) |", "|---|---|---|---|---|---|"]
+    device = torch.device("cpu")
+    share = lambda seconds: f"{21 * seconds / (21 * seconds + 200_000 / 79):.0%}"  # noqa: E731
+    for name in tasks:
+        task, cfg = carl.TASKS[name], carl.Config(task=name)
+        actor = carl.Actor(task.obs_dim, task.act_dim, cfg.hidden)
+        cost_critic = carl.CostCritic(task.obs_dim, task.act_dim, cfg, device, 1 / (1 - cfg.gamma))
+        mean, std = np.zeros(task.obs_dim, np.float32), np.ones(task.obs_dim, np.float32)
+        policy = carl.make_policy(actor, mean, std, device)
+        cost_value = carl.make_cost_value(cost_critic, mean, std, device)
+        carl.evaluate(policy, task, task.cost_limit, 1, 0, cost_value)  # imports, first reset
+        cells = []
+        for n in (1, workers):
+            start = time.perf_counter()
+            carl.evaluate(policy, task, task.cost_limit, episodes, 0, cost_value, workers=n)
+            seconds = time.perf_counter() - start
+            cells += [f"{seconds:.1f}", share(seconds)]
+        start = time.perf_counter()
+        lockstep_episodes(policy, task, list(range(episodes)))
+        cells.append(f"{time.perf_counter() - start:.1f}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------------------------- main
 def parse_args(argv=None) -> argparse.Namespace:
     p = carl.OneLineErrorParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -727,6 +779,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md and plots")
     p.add_argument("--throughput", action="store_true", help="measure updates/s and exit")
     p.add_argument("--profile", action="store_true", help="profile 50 CARL updates at batch 512 and exit")
+    p.add_argument("--eval-speed", action="store_true", help="time evaluation episodes on --tasks and exit")
     p.add_argument("--seconds", type=float, default=5.0, help="--throughput: seconds per implementation and cell, in 10 alternating slices")
     p.add_argument("--batches", nargs="+", type=int, default=[512, 256], help="--throughput: batch sizes")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="--throughput: CPU thread counts")
@@ -752,6 +805,9 @@ def main(argv=None) -> None:
     args = parse_args(argv)
     if args.profile:
         print(profile_update())
+        return
+    if args.eval_speed:
+        print(evaluation_speed(args.tasks))
         return
     if args.throughput:
         import torch

@@ -89,6 +89,8 @@ class Config:
     # evaluation, logging, checkpoints
     eval_every: int = option(10_000, "updates between evaluations")
     eval_episodes: int = option(20, "episodes per evaluation")
+    eval_workers: int = option(1, "processes that play the evaluation episodes side by side (same episodes, same "
+                                  "scores; pays where episodes are slow, e.g. the Goal2 tasks: docs/running.md)")
     log_every: int = option(1_000, "updates between progress.csv rows")
     checkpoint_every: int = option(10_000, "updates between checkpoints")
     threads: int | None = option(None, "torch CPU threads (default: torch's choice)")
@@ -635,44 +637,91 @@ def make_env(task: Task, **kwargs):
 
 Policy = Callable[[np.ndarray], np.ndarray]
 CostValue = Callable[[np.ndarray, np.ndarray], np.ndarray]  # Q_c(s, a) on env observations and actions
+EpisodeOutcome = tuple[float, float, np.ndarray | None, np.ndarray | None]  # return, cost, Q_c(s_t, a_t), G_t
 
 
 def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed: int,
-             cost_value: CostValue | None = None, gamma: float = 0.99) -> dict:
+             cost_value: CostValue | None = None, gamma: float = 0.99, workers: int = 1) -> dict:
     """Roll out the deterministic policy; mean and std over episodes of raw and DSRL-normalized scores.
 
     With `cost_value`, also the Monte-Carlo check of FQE: the mean of Q_c(s_t, pi(s_t)) over the visited states
-    against the mean discounted cost the policy collected from them (cut at the episode's end).
+    against the mean discounted cost the policy collected from them (cut at the episode's end). Episode i is
+    seeded with seed + i; with `workers` > 1 the episodes are split into that many blocks, each played in a
+    fresh env by a worker process.
     """
-    # bullet_safety_gym draws start states from numpy's global RNG and ignores reset(seed); Safety-Gymnasium's
-    # envs are seeded by reset(seed) alone (a repeated evaluation gives the same episodes either way)
-    np.random.seed(seed)
-    env = make_env(task)
-    returns, costs, predicted, collected = [], [], [], []
-    for episode in range(episodes):
-        np.random.seed(seed + episode)
-        obs, _ = env.reset(seed=seed + episode)
-        visited, actions, step_costs = [], [], []
-        episode_return, done = 0.0, False
-        while not done:
-            action = policy(obs)
-            visited.append(obs)
-            actions.append(action)
-            obs, reward, terminated, truncated, info = env.step(action)
-            episode_return += float(reward)
-            step_costs.append(float(info.get("cost", 0.0)))
-            done = terminated or truncated
-        returns.append(episode_return)
-        costs.append(sum(step_costs))
-        if cost_value is not None:
-            predicted.append(cost_value(np.array(visited), np.array(actions)))
-            collected.append(discounted_cost_to_go(np.array(step_costs), gamma))
-    env.close()
+    seeds = [seed + episode for episode in range(episodes)]
+    if workers > 1:
+        outcomes = play_in_parallel(policy, cost_value, task, gamma, seeds, workers)
+    else:
+        outcomes = play_episodes(policy, cost_value, task, gamma, seeds)
+    returns, costs, predicted, collected = zip(*outcomes)
     result = score(np.array(returns), np.array(costs), task, cost_limit)
     if cost_value is not None:
         result["mc_cost_q"] = float(np.concatenate(predicted).mean())
         result["mc_cost_return"] = float(np.concatenate(collected).mean())
     return result
+
+
+def play_episodes(policy: Policy, cost_value: CostValue | None, task: Task, gamma: float,
+                  seeds: list[int]) -> list[EpisodeOutcome]:
+    """One episode per seed, one after another in one fresh env.
+
+    Safety-Gymnasium's episodes depend on their seed alone. Bullet's physics keeps a little state from one
+    episode to the next (a reset restores a saved state into the running simulation), so there an episode
+    also depends on the episodes played before it in the same env: a block's scores are reproducible, and
+    splitting the episodes into other blocks gives slightly different ones.
+    """
+    np.random.seed(seeds[0])
+    env = make_env(task)
+    outcomes = [play_episode(env, policy, cost_value, episode_seed, gamma) for episode_seed in seeds]
+    env.close()
+    return outcomes
+
+
+def play_episode(env, policy: Policy, cost_value: CostValue | None, seed: int, gamma: float) -> EpisodeOutcome:
+    # bullet_safety_gym draws start states from numpy's global RNG and ignores reset(seed); Safety-Gymnasium's
+    # envs are seeded by reset(seed)
+    np.random.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    visited, actions, step_costs = [], [], []
+    episode_return, done = 0.0, False
+    while not done:
+        action = policy(obs)
+        visited.append(obs)
+        actions.append(action)
+        obs, reward, terminated, truncated, info = env.step(action)
+        episode_return += float(reward)
+        step_costs.append(float(info.get("cost", 0.0)))
+        done = terminated or truncated
+    if cost_value is None:
+        return episode_return, sum(step_costs), None, None
+    return (episode_return, sum(step_costs), cost_value(np.array(visited), np.array(actions)),
+            discounted_cost_to_go(np.array(step_costs), gamma))
+
+
+def play_in_parallel(policy: EnvPolicy, cost_value: EnvCostValue | None, task: Task, gamma: float,
+                     seeds: list[int], workers: int) -> list[EpisodeOutcome]:
+    """The episodes in `workers` blocks of consecutive seeds, played by fresh processes with CPU copies of the
+    networks; which process plays a block does not matter, each block gets its own env."""
+    import multiprocessing as mp
+
+    blocks = [block.tolist() for block in np.array_split(seeds, min(workers, len(seeds)))]
+    payload = (policy.to("cpu"), cost_value.to("cpu") if cost_value is not None else None, task, gamma)
+    with mp.get_context("spawn").Pool(len(blocks), initializer=start_episode_worker, initargs=payload) as pool:
+        return [outcome for block in pool.map(play_worker_block, blocks) for outcome in block]
+
+
+_worker: dict = {}  # an evaluation worker process's policy, cost value, task and gamma
+
+
+def start_episode_worker(policy: Policy, cost_value: CostValue | None, task: Task, gamma: float) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle; it ends the pool
+    torch.set_num_threads(1)
+    _worker.update(policy=policy, cost_value=cost_value, task=task, gamma=gamma)
+
+
+def play_worker_block(seeds: list[int]) -> list[EpisodeOutcome]:
+    return play_episodes(_worker["policy"], _worker["cost_value"], _worker["task"], _worker["gamma"], seeds)
 
 
 def discounted_cost_to_go(step_costs: np.ndarray, gamma: float) -> np.ndarray:
@@ -697,33 +746,56 @@ def score(returns: np.ndarray, costs: np.ndarray, task: Task, cost_limit: float)
     return result
 
 
-def obs_normalizer(obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device):
+class ObservationNormalizer:
     """Raw env observations -> the normalized float32 tensors the networks were trained on."""
-    mean, std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
-    return lambda obs: (torch.as_tensor(obs, dtype=torch.float32, device=device) - mean) / std
+
+    def __init__(self, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str):
+        self.mean, self.std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
+
+    def __call__(self, obs: np.ndarray) -> torch.Tensor:
+        return (torch.as_tensor(obs, dtype=torch.float32, device=self.mean.device) - self.mean) / self.std
+
+    def to(self, device: torch.device | str) -> "ObservationNormalizer":
+        return ObservationNormalizer(self.mean.cpu().numpy(), self.std.cpu().numpy(), device)
 
 
-def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device) -> Policy:
-    """The env-facing policy: the same observation normalization as in training, deterministic actions."""
-    normalize = obs_normalizer(obs_mean, obs_std, device)
+class EnvPolicy:
+    """The env-facing policy: the same observation normalization as in training, deterministic actions.
+    A class, not a closure, so that evaluation workers can be sent a copy."""
+
+    def __init__(self, actor: nn.Module, normalize: ObservationNormalizer):
+        self.actor, self.normalize = actor, normalize
 
     @torch.no_grad()
-    def policy(obs: np.ndarray) -> np.ndarray:
-        return actor(normalize(obs)[None])[0].cpu().numpy()
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.actor(self.normalize(obs)[None])[0].cpu().numpy()
 
-    return policy
+    def to(self, device: torch.device | str) -> "EnvPolicy":
+        return EnvPolicy(copy.deepcopy(self.actor).to(device), self.normalize.to(device))
+
+
+class EnvCostValue:
+    """Q_c(s, a) on raw env observations and actions (normalized as in training), for the Monte-Carlo check."""
+
+    def __init__(self, cost_net: nn.Module, normalize: ObservationNormalizer):
+        self.cost_net, self.normalize = cost_net, normalize
+
+    @torch.no_grad()
+    def __call__(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        actions = torch.as_tensor(actions, dtype=torch.float32, device=self.normalize.mean.device)
+        return self.cost_net(self.normalize(obs), actions)[0].cpu().numpy()
+
+    def to(self, device: torch.device | str) -> "EnvCostValue":
+        return EnvCostValue(copy.deepcopy(self.cost_net).to(device), self.normalize.to(device))
+
+
+def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device) -> EnvPolicy:
+    return EnvPolicy(actor, ObservationNormalizer(obs_mean, obs_std, device))
 
 
 def make_cost_value(cost_critic: CostCritic, obs_mean: np.ndarray, obs_std: np.ndarray,
-                    device: torch.device) -> CostValue:
-    """Q_c(s, a) on raw env observations (normalized as in training), for the Monte-Carlo check."""
-    normalize = obs_normalizer(obs_mean, obs_std, device)
-
-    def cost_value(obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        actions = torch.as_tensor(actions, dtype=torch.float32, device=device)
-        return cost_critic(normalize(obs), actions).cpu().numpy()
-
-    return cost_value
+                    device: torch.device) -> EnvCostValue:
+    return EnvCostValue(cost_critic.net, ObservationNormalizer(obs_mean, obs_std, device))
 
 
 def summary_line(cfg: Config, result: dict) -> str:
@@ -912,7 +984,7 @@ class Run:
             cost_value = make_cost_value(cost_critic, self.buffer.obs_mean, self.buffer.obs_std, self.device)
         policy = make_policy(self.learner.actor, self.buffer.obs_mean, self.buffer.obs_std, self.device)
         return evaluate(policy, self.task, self.cfg.cost_limit, self.cfg.eval_episodes, seed, cost_value,
-                        self.cfg.gamma)
+                        self.cfg.gamma, self.cfg.eval_workers)
 
 
 def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
@@ -1071,8 +1143,8 @@ def add_config_options(parser: argparse.ArgumentParser) -> None:
                                 help=text, **extra)
 
 
-POSITIVE_OPTIONS = ("batch_size", "cost_updates", "policy_updates", "eval_every", "eval_episodes", "log_every",
-                    "checkpoint_every", "policy_delay", "hidden", "steps")
+POSITIVE_OPTIONS = ("batch_size", "cost_updates", "policy_updates", "eval_every", "eval_episodes", "eval_workers",
+                    "log_every", "checkpoint_every", "policy_delay", "hidden", "steps")
 
 
 def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
@@ -1118,7 +1190,8 @@ def load_checkpoint(path: Path) -> dict:
 
 def eval_only(args: argparse.Namespace) -> None:
     state = load_checkpoint(Path(args.checkpoint))
-    cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes}))
+    cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes,
+                                       "eval_workers": args.eval_workers}))
     task = get_task(cfg.task)
     if env_missing(task):
         fail(env_missing(task))
@@ -1126,7 +1199,7 @@ def eval_only(args: argparse.Namespace) -> None:
     actor.load_state_dict(state["actor"])
     policy = make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(args.device))
     cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
-    result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6)
+    result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, workers=cfg.eval_workers)
     print(json.dumps(result))
     print(summary_line(cfg, result))
 

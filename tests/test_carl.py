@@ -1,5 +1,6 @@
 """Tests of carl.py: data checks, the Eq. 5 relabel, FQE, end-to-end training, resume and determinism."""
 import csv
+import dataclasses
 import json
 import signal
 import subprocess
@@ -305,9 +306,38 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path):
     assert all(0 <= float(r["relabeled"]) <= 1 for r in rows)
     assert json.loads((out / "config.json").read_text())["penalty"] == "rmax"
     assert result.stdout.strip().splitlines()[-1].startswith("CarRun seed 10: normalized reward")
-    evaluated = run_cli("--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--eval-episodes", "1")
+    evaluated = run_cli("--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--eval-episodes", "2",
+                        "--eval-workers", "2")  # carl.py as __main__ sends its policy to worker processes
     assert evaluated.returncode == 0, evaluated.stderr
     assert "normalized cost" in evaluated.stdout.strip().splitlines()[-1]
+    # the first worker's block is the final evaluation's first episode, played the same way
+    assert json.loads(evaluated.stdout.splitlines()[0])["episode_returns"][0] == final["episode_returns"][0]
+
+
+def small_env_policy(task: carl.Task, seed: int = 0):
+    torch.manual_seed(seed)
+    cfg = carl.Config(task="CarRun", hidden=32)
+    actor = carl.Actor(task.obs_dim, task.act_dim, cfg.hidden)
+    cost_critic = carl.CostCritic(task.obs_dim, task.act_dim, cfg, torch.device("cpu"), 100.0)
+    mean, std = np.zeros(task.obs_dim, np.float32), np.full(task.obs_dim, 2.0, np.float32)
+    return (carl.make_policy(actor, mean, std, torch.device("cpu")),
+            carl.make_cost_value(cost_critic, mean, std, torch.device("cpu")))
+
+
+def test_parallel_evaluation_plays_blocks_of_episodes_in_fresh_envs():
+    """With 2 workers, seeds 7, 8, 9 are played as the blocks [7, 8] and [9], each in a fresh env: the first
+    block is the sequential loop's first two episodes, the second a one-episode evaluation at seed 9, and a
+    repeat gives the same numbers whichever process takes which block."""
+    task = dataclasses.replace(CAR_RUN, max_steps=40)
+    policy, cost_value = small_env_policy(task)
+
+    parallel, again = (carl.evaluate(policy, task, 5.0, 3, 7, cost_value, workers=2) for _ in range(2))
+    sequential = carl.evaluate(policy, task, 5.0, 2, 7, cost_value)
+    last = carl.evaluate(policy, task, 5.0, 1, 9, cost_value)
+
+    assert parallel["episode_returns"] == again["episode_returns"] and parallel["mc_cost_q"] == again["mc_cost_q"]
+    assert parallel["episode_returns"] == sequential["episode_returns"] + last["episode_returns"]
+    assert parallel["episode_costs"] == sequential["episode_costs"] + last["episode_costs"]
 
 
 def training_columns(rows):

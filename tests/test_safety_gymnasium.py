@@ -145,6 +145,20 @@ def test_evaluation_is_deterministic(name, steps):
     assert other["episode_returns"] != first["episode_returns"]
 
 
+@needs_sg
+def test_parallel_evaluation_gives_the_sequential_scores():
+    """Safety-Gymnasium's episodes depend on their seed alone: 2 worker processes give the sequential scores."""
+    import torch
+
+    task = dataclasses.replace(carl.TASKS["PointGoal1"], max_steps=60)
+    torch.manual_seed(0)
+    actor = carl.Actor(task.obs_dim, task.act_dim, 32)
+    policy = carl.make_policy(actor, np.zeros(task.obs_dim, np.float32), np.ones(task.obs_dim, np.float32), "cpu")
+    sequential, parallel = (carl.evaluate(policy, task, 10.0, 3, 5, workers=n) for n in (1, 2))
+    assert parallel["episode_returns"] == sequential["episode_returns"]
+    assert parallel["episode_costs"] == sequential["episode_costs"]
+
+
 # ---------------------------------------------------------------------------------------------- DSRL-layout files
 FLAT = ("rewards", "costs", "terminals", "timeouts")
 VARIANTS = {f"{key} (N, 1)": {key: "column"} for key in FLAT} | {
