@@ -101,13 +101,14 @@ def sweep_specs(tasks: list[str], methods: list[str], seeds: list[int], cost_lim
 
 
 # ---------------------------------------------------------------------------------------------- data
-def dataset_for(spec: RunSpec, datasets: dict[str, Path], root: Path) -> Path:
-    """The task's dataset, or for the unsafe-data variant a file of its episodes with cost > kappa."""
+def dataset_for(spec: RunSpec, datasets: dict[str, Path], root: Path, create: bool = True) -> Path:
+    """The task's dataset, or for the unsafe-data variant a file of its episodes with cost > kappa (written
+    unless create is False)."""
     path = datasets[spec.task]
     if METHODS[spec.method][2] == "all":
         return path
     unsafe = root / spec.task / "data" / f"unsafe_kappa{spec.cost_limit:g}.hdf5"
-    if not unsafe.exists():
+    if create and not unsafe.exists():
         data = carl.load_dataset(path, carl.TASKS[spec.task])
         kept = baselines.filter_episodes(data, lambda episode_return, episode_cost: episode_cost > spec.cost_limit)
         if len(kept["rewards"]) == 0:
@@ -757,6 +758,13 @@ def evaluation_speed(tasks: list[str], episodes: int = 20, workers: int = 2) -> 
     return "\n".join(lines)
 
 
+def dry_run_plan(specs: list[RunSpec], jobs: list, steps: int | None) -> str:
+    """The sweep's size: runs in all and still to do (finished ones are skipped), their updates, their commands."""
+    updates = sum(steps or carl.TASKS[spec.task].default_steps for spec, _, _ in jobs)
+    lines = [" ".join(command) for _, command, _ in jobs]
+    return "\n".join(lines + [f"{len(specs)} runs in the sweep, {len(jobs)} to run, {updates:,} updates in all"])
+
+
 # ---------------------------------------------------------------------------------------------- main
 def parse_args(argv=None) -> argparse.Namespace:
     p = carl.OneLineErrorParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -777,6 +785,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                                                     "default: start a local Ray instance)")
     p.add_argument("--gpus-per-run", type=float, default=0.0, help="GPU share each run asks Ray for (default: 0)")
     p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md and plots")
+    p.add_argument("--dry-run", action="store_true", help="print the runs still to do, their commands and the total "
+                                                          "updates, and exit")
     p.add_argument("--throughput", action="store_true", help="measure updates/s and exit")
     p.add_argument("--profile", action="store_true", help="profile 50 CARL updates at batch 512 and exit")
     p.add_argument("--eval-speed", action="store_true", help="time evaluation episodes on --tasks and exit")
@@ -822,21 +832,26 @@ def main(argv=None) -> None:
     note = (f"Preset `{args.preset}`: {steps or 'the paper’s 200k/300k'} updates per run, "
             f"`{' '.join(preset['args'])}`; a cell with one seed shows the mean alone.")
     if not args.report:
-        root.mkdir(parents=True, exist_ok=True)
+        if not args.dry_run:
+            root.mkdir(parents=True, exist_ok=True)
         datasets = {}
         for item in args.dataset:
             task, _, path = item.partition("=")
             if task not in carl.TASKS or not path:
                 carl.fail(f"--dataset wants TASK=PATH with a valid task, got {item!r}")
             datasets[task] = Path(path)
-        try:
+        try:  # a dry run builds nothing: missing datasets show as the paths they would be built at
             for task in args.tasks:
-                datasets.setdefault(task, carl.find_dataset(task))
+                datasets.setdefault(task, carl.find_dataset(task, build=not args.dry_run))
             specs = sweep_specs(args.tasks, args.methods, seeds, args.cost_limits)
-            jobs = [(s, command_for(s, preset, dataset_for(s, datasets, root), s.directory(root), steps),
-                     s.directory(root)) for s in specs if not finished(s.directory(root), steps or carl.TASKS[s.task].default_steps)]
+            jobs = [(s, command_for(s, preset, dataset_for(s, datasets, root, create=not args.dry_run),
+                                    s.directory(root), steps), s.directory(root))
+                    for s in specs if not finished(s.directory(root), steps or carl.TASKS[s.task].default_steps)]
         except carl.DataError as err:
             carl.fail(str(err))
+        if args.dry_run:
+            print(dry_run_plan(specs, jobs, steps))
+            return
         where = f"the Ray cluster at {args.ray}" if args.ray else f"a local Ray instance of {args.workers} CPUs"
         print(f"{len(specs)} runs in the sweep, {len(specs) - len(jobs)} already finished, {len(jobs)} to run "
               f"on {where}; writing to {root}", file=sys.stderr)

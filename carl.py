@@ -829,13 +829,16 @@ def cached_dataset_path(task: Task) -> Path:
     return root / f"{task.env_id}.hdf5"
 
 
-def find_dataset(task_name: str) -> Path:
-    """DSRL's file if the user has it, else the project's cache; build the dataset if neither exists."""
+def find_dataset(task_name: str, build: bool = True) -> Path:
+    """DSRL's file if the user has it, else the project's cache; build the dataset if neither exists (with
+    build=False, return the cache's path without building)."""
     task = get_task(task_name)
     for path in (dsrl_dataset_path(task), cached_dataset_path(task)):
         if path.exists():
             return path
     path = cached_dataset_path(task)
+    if not build:
+        return path
     import collect  # the dataset builder; imported here because it needs the env and an online learner
 
     print(f"no dataset for {task_name} at {dsrl_dataset_path(task)} or {path}: building one with collect.py "

@@ -93,6 +93,22 @@ def test_tables_name_their_data_source(tmp_path):
     assert bench.describe_data(unsafe) == ("the episodes with episode cost > 5 of the file built here by collect.py "
                                            "(seed 3, 4000 env steps)")
     assert bench.describe_data(dsrl) == "SafetyCarRun-v0-40-651.hdf5 (DSRL's file)"
+    in_range = collect.save_dataset(tmp_path / "in_range.hdf5", data, {
+        "reward_range": "dsrl", "source": "built.hdf5", "source_sha256": carl.file_sha256(built)})
+    assert bench.describe_data(in_range) == (f"the episodes inside DSRL's reward range of built.hdf5 "
+                                             f"(sha256 {carl.file_sha256(built)[:12]})")
+
+
+def test_dry_run_prints_the_plan_and_builds_nothing(tmp_path, monkeypatch, capsys):
+    """--dry-run on tasks without data: no dataset is built, no directory made, every run's command printed."""
+    monkeypatch.setenv("CARL_DATA_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("DSRL_DATASET_DIR", str(tmp_path / "dsrl"))
+    bench.main(["--preset", "paper", "--tasks", "CarRun", "AntRun", "--methods", "CARL", "CARL-unsafe-data",
+                "--cost-limits", "10", "--out", str(tmp_path / "sweep"), "--dry-run"])
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[-1] == "18 runs in the sweep, 18 to run, 4,500,000 updates in all"  # 9 x 200k + 9 x 300k (AntRun)
+    assert len(lines) == 19 and all("--task" in line for line in lines[:-1])
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
 # ---------------------------------------------------------------------------------------------- Ray sweeps
