@@ -221,6 +221,15 @@ def test_short_collection_on_carrun_writes_a_valid_dataset(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["car.hdf5", "car.hdf5.png", "car.hdf5.summary.json"]
 
 
+def test_same_seed_same_file(tmp_path):
+    """Two builds with one seed write the same arrays (on one machine; PPO's floats may differ across CPUs)."""
+    first, again = (carl.load_dataset(collect.build_dataset("CarRun", out=tmp_path / f"{name}.hdf5", seed=1,
+                                                            env_steps=2048, episodes=0, progress=False), CAR)
+                    for name in ("first", "again"))
+    assert len(first["rewards"]) >= 4 * CAR.max_steps
+    assert all(np.array_equal(first[key], again[key]) for key in carl.DSRL_KEYS)
+
+
 def test_sigterm_stops_a_build_without_a_file(tmp_path):
     """SIGTERM (SLURM, Ray, docker stop) ends a build like Ctrl-C: exit 143, nothing at --out, no temporary file."""
     import signal
