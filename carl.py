@@ -89,8 +89,8 @@ class Config:
     # evaluation, logging, checkpoints
     eval_every: int = option(10_000, "updates between evaluations")
     eval_episodes: int = option(20, "episodes per evaluation")
-    eval_workers: int = option(1, "processes that play the evaluation episodes side by side (same episodes, same "
-                                  "scores; pays where episodes are slow, e.g. the Goal2 tasks: docs/running.md)")
+    eval_workers: int = option(1, "processes that play the evaluation episodes side by side; pays where episodes "
+                                  "are slow, e.g. the Goal tasks (same scores there; docs/running.md)")
     log_every: int = option(1_000, "updates between progress.csv rows")
     checkpoint_every: int = option(10_000, "updates between checkpoints")
     threads: int | None = option(None, "torch CPU threads (default: torch's choice)")
