@@ -372,7 +372,29 @@ def plot_all(root: Path, rows: list[dict]) -> None:
         plt.close(fig)
         plot_cost_limits(root, task, [r for r in rows if r["task"] == task and r["method"] == "CARL"], plt)
         plot_fqe_check(root, task, cost_limit, plt)
+        fqe_table = fqe_check_table(root, task, cost_limit)
+        if fqe_table:
+            (root / f"fqe_check_{task}.md").write_text(fqe_table)
         plot_episodes(root, task, [r for r in rows if r["task"] == task], plt)
+
+
+def fqe_check_table(root: Path, task: str, cost_limit: float, every: int = 20_000) -> str:
+    """The numbers behind plot_fqe_check, for the README: per run, at every `every` updates and the last
+    evaluation, the batch's mean Q_c, the shares above the bound and relabeled, the scores, the Monte-Carlo check."""
+    lines = ["| run | updates | mean Q_c | > bound | relabeled | reward | cost | MC: Q_c(s, π(s)) vs collected |",
+             "|---|---|---|---|---|---|---|---|"]
+    for progress in sorted(root.glob(f"{task}/*/kappa{cost_limit:g}/seed*/progress.csv")):
+        evals = [r for r in csv.DictReader(progress.open())
+                 if r.get("cost_q") and r.get("cost_q_above_bound") and r.get("mc_cost_q")]  # CARL's runs
+        if not evals:
+            continue
+        run = f"{progress.parents[2].name} {progress.parent.name}"
+        for r in [r for r in evals if int(r["step"]) % every == 0 or r is evals[-1]]:
+            lines.append(f"| {run} | {int(r['step']) // 1000}k | {float(r['cost_q']):.1f} | "
+                         f"{float(r['cost_q_above_bound']):.0%} | {float(r['relabeled']):.0%} | "
+                         f"{float(r['norm_reward_mean']):.2f} | {float(r['norm_cost_mean']):.2f} | "
+                         f"{float(r['mc_cost_q']):.1f} vs {float(r['mc_cost_return']):.1f} |")
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
 def plot_fqe_check(root: Path, task: str, cost_limit: float, plt) -> None:
