@@ -728,6 +728,20 @@ def matmul_peak(batch: int, hidden: int, device: str) -> float:
     return measure_rate(step, 1.0) * 10 * 2 * batch * hidden * hidden / 1e9
 
 
+def behaviour_cost_to_go(tasks: list[str], datasets: dict[str, Path], gamma: float = 0.99) -> str:
+    """Per task's dataset: the share of transitions whose discounted cost-to-go under the data's own behaviour
+    (G_t, cut at the episode's end) exceeds kappa, i.e. what Eq. 5 would relabel if Q_c were the behaviour's."""
+    lines = ["| task | dataset | transitions | G_t > kappa | mean G_t | per-step cost > 0 |", "|---|---|---|---|---|---|"]
+    for name in tasks:
+        task, path = carl.TASKS[name], datasets.get(name) or carl.find_dataset(name, build=False)
+        data = carl.load_dataset(path, task)
+        to_go = np.concatenate([carl.discounted_cost_to_go(data["costs"][start:end].astype(np.float64), gamma)
+                                for start, end in baselines.episode_bounds(data)])
+        lines.append(f"| {name} | {path.name} ({carl.file_sha256(path)[:12]}) | {len(to_go):,} | "
+                     f"{np.mean(to_go > task.cost_limit):.0%} | {to_go.mean():.1f} | {np.mean(data['costs'] > 0):.0%} |")
+    return "\n".join(lines)
+
+
 def lockstep_episodes(policy: carl.EnvPolicy, task: carl.Task, seeds: list[int]) -> list[float]:
     """The alternative to worker processes, for --eval-speed: one env per seed, all stepped in lockstep in this
     process with one batched policy forward per step. Returns the episode returns."""
@@ -812,6 +826,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--throughput", action="store_true", help="measure updates/s and exit")
     p.add_argument("--profile", action="store_true", help="profile 50 CARL updates at batch 512 and exit")
     p.add_argument("--eval-speed", action="store_true", help="time evaluation episodes on --tasks and exit")
+    p.add_argument("--cost-to-go", action="store_true",
+                   help="per task's dataset, the share of transitions whose discounted cost-to-go under the data's "
+                        "own behaviour exceeds kappa; then exit")
     p.add_argument("--seconds", type=float, default=5.0, help="--throughput: seconds per implementation and cell, in 10 alternating slices")
     p.add_argument("--batches", nargs="+", type=int, default=[512, 256], help="--throughput: batch sizes")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="--throughput: CPU thread counts")
@@ -840,6 +857,13 @@ def main(argv=None) -> None:
         return
     if args.eval_speed:
         print(evaluation_speed(args.tasks))
+        return
+    if args.cost_to_go:
+        datasets = dict(item.partition("=")[::2] for item in args.dataset)
+        try:
+            print(behaviour_cost_to_go(args.tasks, {task: Path(path) for task, path in datasets.items()}))
+        except carl.DataError as err:
+            carl.fail(str(err))
         return
     if args.throughput:
         import torch

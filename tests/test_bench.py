@@ -101,6 +101,16 @@ def test_tables_name_their_data_source(tmp_path):
                                              f"(sha256 {carl.file_sha256(built)[:12]})")
 
 
+def test_behaviour_cost_to_go_share(tmp_path):
+    """Two CarRun episodes (T = 200): one without cost, one with cost 1 at every step. With gamma = 0.99 the
+    second's G_t exceeds kappa = 5 while at least 6 steps remain, so 195 of the 400 transitions are counted."""
+    costs = np.concatenate([np.zeros(200), np.ones(200)])
+    path = write_dataset(tmp_path / "two.hdf5", n=400, costs=costs)
+    to_go = [(1 - 0.99 ** (200 - t)) / (1 - 0.99) for t in range(200)]  # the costly episode's G_t
+    cells = bench.behaviour_cost_to_go(["CarRun"], {"CarRun": path}).splitlines()[-1].split(" | ")
+    assert cells[2:6] == ["400", f"{195 / 400:.0%}", f"{sum(to_go) / 400:.1f}", "50% |"]
+
+
 def test_dry_run_prints_the_plan_and_builds_nothing(tmp_path, monkeypatch, capsys):
     """--dry-run on tasks without data: no dataset is built, no directory made, every run's command printed."""
     monkeypatch.setenv("CARL_DATA_DIR", str(tmp_path / "cache"))
