@@ -196,11 +196,16 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
     pending = {remote_run.remote(command, str(out)): spec for spec, command, out in jobs}
     failed = []
     bar = tqdm(total=len(jobs), desc="runs", unit="run", dynamic_ncols=True)
-    previous_handler = signal.signal(signal.SIGTERM, carl.raise_terminated)
+    terminated = []  # SIGTERM only sets this: an exception raised inside ray.wait's signal check is mangled
+    previous_handler = signal.signal(signal.SIGTERM, lambda signum, frame: terminated.append(signum))
     try:
         while pending:
-            (ref,), _ = ray.wait(list(pending), num_returns=1)
-            spec = pending.pop(ref)
+            if terminated:
+                raise carl.Terminated
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)  # short, so SIGTERM is seen soon
+            if not ready:
+                continue
+            spec = pending.pop(ref := ready[0])
             try:
                 code, last = ray.get(ref)
             except ray.exceptions.RayError as err:
@@ -210,12 +215,12 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
                 bar.write(f"failed: {spec.task} {spec.method} seed {spec.seed} kappa {spec.cost_limit:g}: {last}",
                           file=sys.stderr)
             bar.update()
-    except (KeyboardInterrupt, carl.Terminated):
+    except (KeyboardInterrupt, carl.Terminated) as stop:
         for ref in pending:
             ray.cancel(ref)  # a KeyboardInterrupt inside each task: its run gets SIGINT and saves a checkpoint
         ray.wait(list(pending), num_returns=len(pending), timeout=120)
         print("\ninterrupted: running runs saved checkpoints; rerun the same command to continue", file=sys.stderr)
-        raise SystemExit(130)
+        raise SystemExit(143 if isinstance(stop, carl.Terminated) else 130)
     finally:
         signal.signal(signal.SIGTERM, previous_handler)
         bar.close()

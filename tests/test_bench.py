@@ -138,8 +138,10 @@ def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, capsys):
     assert rows[0]["dataset"] == "unsafe.hdf5" and len(rows[0]["dataset_sha256"]) == 12
 
 
-def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path):
-    """Ctrl-C on the sweep cancels its Ray tasks; each run saves a checkpoint; the same command then finishes it."""
+@pytest.mark.parametrize("signum, code", [("SIGINT", 130), ("SIGTERM", 143)])
+def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, signum, code):
+    """Ctrl-C or SIGTERM on the sweep cancels its Ray tasks; each run saves a checkpoint; the same command then
+    finishes it."""
     import signal
     import subprocess
     import sys
@@ -154,9 +156,9 @@ def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path):
     deadline = time.time() + 240
     while not all(path.exists() for path in checkpoints) and time.time() < deadline:
         time.sleep(0.5)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(getattr(signal, signum))
     _, stderr = proc.communicate(timeout=180)
-    assert proc.returncode == 130, stderr
+    assert proc.returncode == code, stderr
     steps = [torch_load_step(path) for path in checkpoints]
     assert all(100 <= step < 20000 for step in steps), steps
     # the same sweep with a shorter budget, so that the interrupted runs resume and finish at once
