@@ -4,6 +4,9 @@
     python bench.py --preset paper --tasks BallRun CarRun DroneRun AntRun BallCircle CarCircle DroneCircle AntCircle
     python bench.py --report --out bench_runs/cpu          # rebuild tables and plots from finished runs
     python bench.py --throughput                           # updates/s of carl.py's update vs a plain one
+    python bench.py --preset paper --tasks CarRun --dry-run  # the runs a sweep would make, building nothing
+    python bench.py --eval-speed --tasks PointGoal2        # evaluation's share of a run, 1 process vs workers
+    python bench.py --cost-to-go --tasks BallRun           # share of the data whose own cost-to-go exceeds kappa
 
 (--preset paper is the paper's protocol; listing the eight tasks above runs all of them.)
 
