@@ -167,15 +167,21 @@ def run_command(command: list[str], out: str) -> tuple[int, str]:
     """One run as a subprocess, its output appended to <out>/stdout.log; returns its exit code and last line.
 
     This is the body of a Ray task. Cancelling the task raises KeyboardInterrupt here, which is passed on to the
-    run as SIGINT, so the run saves its checkpoint before it exits."""
+    run as SIGTERM (not SIGINT: a Ray worker ignores SIGINT, and so would the run it starts), so the run saves
+    its checkpoint before it exits."""
     log_path = Path(out) / "stdout.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with log_path.open("a") as log:
         proc = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         try:
-            code = proc.wait()
+            code = None
+            while code is None:  # short waits: Ray's cancel can raise KeyboardInterrupt only between them
+                try:
+                    code = proc.wait(timeout=1.0)
+                except subprocess.TimeoutExpired:
+                    pass
         except KeyboardInterrupt:
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(signal.SIGTERM)
             proc.wait()
             raise
     return code, last_line(log_path)
@@ -199,13 +205,16 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
     pending = {remote_run.remote(command, str(out)): spec for spec, command, out in jobs}
     failed = []
     bar = tqdm(total=len(jobs), desc="runs", unit="run", dynamic_ncols=True)
-    terminated = []  # SIGTERM only sets this: an exception raised inside ray.wait's signal check is mangled
-    previous_handler = signal.signal(signal.SIGTERM, lambda signum, frame: terminated.append(signum))
+    # Ctrl-C and SIGTERM only note the signal: an exception raised inside ray.wait's own signal check is lost or
+    # mangled, so the loop raises it between short waits
+    stops: list[int] = []
+    previous = {signum: signal.signal(signum, lambda signum, frame: stops.append(signum))
+                for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
         while pending:
-            if terminated:
-                raise carl.Terminated
-            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)  # short, so SIGTERM is seen soon
+            if stops:
+                raise KeyboardInterrupt if stops[0] == signal.SIGINT else carl.Terminated
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
             if not ready:
                 continue
             spec = pending.pop(ref := ready[0])
@@ -220,12 +229,13 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
             bar.update()
     except (KeyboardInterrupt, carl.Terminated) as stop:
         for ref in pending:
-            ray.cancel(ref)  # a KeyboardInterrupt inside each task: its run gets SIGINT and saves a checkpoint
+            ray.cancel(ref)  # a KeyboardInterrupt inside each task: its run gets SIGTERM and saves a checkpoint
         ray.wait(list(pending), num_returns=len(pending), timeout=120)
         print("\ninterrupted: running runs saved checkpoints; rerun the same command to continue", file=sys.stderr)
         raise SystemExit(143 if isinstance(stop, carl.Terminated) else 130)
     finally:
-        signal.signal(signal.SIGTERM, previous_handler)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
         bar.close()
         ray.shutdown()
     return failed
