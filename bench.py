@@ -167,8 +167,8 @@ def run_command(command: list[str], out: str) -> tuple[int, str]:
     """One run as a subprocess, its output appended to <out>/stdout.log; returns its exit code and last line.
 
     This is the body of a Ray task. Cancelling the task raises KeyboardInterrupt here, which is passed on to the
-    run as SIGTERM (not SIGINT: a Ray worker ignores SIGINT, and so would the run it starts), so the run saves
-    its checkpoint before it exits."""
+    run as SIGTERM (which the scripts handle themselves, whatever signal settings the Ray worker passes on), so
+    the run saves its checkpoint before it exits."""
     log_path = Path(out) / "stdout.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with log_path.open("a") as log:
@@ -205,8 +205,8 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
     pending = {remote_run.remote(command, str(out)): spec for spec, command, out in jobs}
     failed = []
     bar = tqdm(total=len(jobs), desc="runs", unit="run", dynamic_ncols=True)
-    # Ctrl-C and SIGTERM only note the signal: an exception raised inside ray.wait's own signal check is lost or
-    # mangled, so the loop raises it between short waits
+    # Ctrl-C and SIGTERM only note the signal (an exception raised inside ray.wait's own signal check comes out as
+    # a SystemError), and the loop raises it between short waits
     stops: list[int] = []
     previous = {signum: signal.signal(signum, lambda signum, frame: stops.append(signum))
                 for signum in (signal.SIGINT, signal.SIGTERM)}
