@@ -868,6 +868,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def dataset_options(items: list[str]) -> dict[str, Path]:
+    """--dataset TASK=PATH options as {task: path}; a malformed one stops with one error line."""
+    datasets = {}
+    for item in items:
+        task, _, path = item.partition("=")
+        if task not in carl.TASKS or not path:
+            carl.fail(f"--dataset wants TASK=PATH with a valid task, got {item!r}")
+        datasets[task] = Path(path)
+    return datasets
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     if args.profile:
@@ -877,9 +888,8 @@ def main(argv=None) -> None:
         print(evaluation_speed(args.tasks))
         return
     if args.cost_to_go:
-        datasets = dict(item.partition("=")[::2] for item in args.dataset)
         try:
-            print(behaviour_cost_to_go(args.tasks, {task: Path(path) for task, path in datasets.items()}))
+            print(behaviour_cost_to_go(args.tasks, dataset_options(args.dataset)))
         except carl.DataError as err:
             carl.fail(str(err))
         return
@@ -898,12 +908,7 @@ def main(argv=None) -> None:
     if not args.report:
         if not args.dry_run:
             root.mkdir(parents=True, exist_ok=True)
-        datasets = {}
-        for item in args.dataset:
-            task, _, path = item.partition("=")
-            if task not in carl.TASKS or not path:
-                carl.fail(f"--dataset wants TASK=PATH with a valid task, got {item!r}")
-            datasets[task] = Path(path)
+        datasets = dataset_options(args.dataset)
         try:  # a dry run builds nothing: missing datasets show as the paths they would be built at
             for task in args.tasks:
                 datasets.setdefault(task, carl.find_dataset(task, build=not args.dry_run))
