@@ -299,6 +299,7 @@ class TD3BC:
     staying close to the data's actions, lambda = alpha / mean |Q1| (their Eq. 3)."""
 
     name, actor_class = "TD3-BC", Actor
+    extra_metrics = ("bc_lambda",)  # lambda of the last actor step: it spikes when mean |Q1| nears 0
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, generator: torch.Generator):
         self.cfg, self.generator = cfg, generator
@@ -307,7 +308,7 @@ class TD3BC:
         self.actor_target, self.critic_target = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
         self.actor_optim, self.critic_optim = make_adam(self.actor, cfg.lr), make_adam(self.critic, cfg.lr)
         self.updates = 0
-        self.last_actor_loss = torch.zeros((), device=device)
+        self.last_actor_loss = self.last_lambda = torch.zeros((), device=device)
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs)
@@ -328,16 +329,18 @@ class TD3BC:
 
         self.updates += 1
         if self.updates % cfg.policy_delay == 0:
-            self.last_actor_loss = self.actor_step(batch)
+            self.last_actor_loss, self.last_lambda = self.actor_step(batch)
             soft_update(self.critic_target, self.critic, cfg.tau)
             soft_update(self.actor_target, self.actor, cfg.tau)
-        return {"critic_loss": critic_loss.detach(), "actor_loss": self.last_actor_loss, "q": q.detach().mean()}
+        return {"critic_loss": critic_loss.detach(), "actor_loss": self.last_actor_loss, "q": q.detach().mean(),
+                "bc_lambda": self.last_lambda}
 
     def actor_objective(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """What the actor maximizes, per row: Q1(s, pi(s)) (the Lagrangian baseline subtracts lambda Q_c)."""
         return self.critic(obs, actions, first_only=True, frozen=True)[0]
 
-    def actor_step(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def actor_step(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """One actor step; returns its loss and its lambda."""
         actions = self.actor(batch["obs"])
         objective = self.actor_objective(batch["obs"], actions)
         lmbda = self.cfg.alpha / objective.abs().mean().detach()
@@ -345,16 +348,16 @@ class TD3BC:
         self.actor_optim.zero_grad(set_to_none=True)
         loss.backward()
         self.actor_optim.step()
-        return loss.detach()
+        return loss.detach(), lmbda
 
     def state_dict(self) -> dict:
         networks = ("actor", "critic", "actor_target", "critic_target", "actor_optim", "critic_optim")
         return {name: getattr(self, name).state_dict() for name in networks} | {
-            "updates": self.updates, "last_actor_loss": self.last_actor_loss}
+            "updates": self.updates, "last_actor_loss": self.last_actor_loss, "last_lambda": self.last_lambda}
 
     def load_state_dict(self, state: dict) -> None:
-        for name, value in state.items():
-            if name in ("updates", "last_actor_loss"):
+        for name, value in state.items():  # checkpoints from before bc_lambda was logged have no last_lambda
+            if name in ("updates", "last_actor_loss", "last_lambda"):
                 setattr(self, name, value)
             else:
                 getattr(self, name).load_state_dict(value)
