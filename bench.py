@@ -398,9 +398,10 @@ def plot_all(root: Path, rows: list[dict]) -> None:
 
 def fqe_check_table(root: Path, task: str, cost_limit: float, every: int = 20_000) -> str:
     """The numbers behind plot_fqe_check, for the README: per run, at every `every` updates and the last
-    evaluation, the batch's mean Q_c, the shares above the bound and relabeled, the scores, the Monte-Carlo check."""
-    lines = ["| run | updates | mean Q_c | > bound | relabeled | reward | cost | MC: Q_c(s, π(s)) vs collected |",
-             "|---|---|---|---|---|---|---|---|"]
+    evaluation, the batch's mean Q_c, the shares above the bound and relabeled, the scores, the Monte-Carlo check,
+    and the backbone's mean Q and TD3-BC's lambda (blank in runs logged before bc_lambda was)."""
+    lines = ["| run | updates | mean Q_c | > bound | relabeled | reward | cost | MC: Q_c(s, π(s)) vs collected "
+             "| mean Q | λ |", "|---|---|---|---|---|---|---|---|---|---|"]
     for progress in sorted(root.glob(f"{task}/*/kappa{cost_limit:g}/seed*/progress.csv")):
         evals = [r for r in csv.DictReader(progress.open())
                  if r.get("cost_q") and r.get("cost_q_above_bound") and r.get("mc_cost_q")]  # CARL's runs
@@ -408,10 +409,12 @@ def fqe_check_table(root: Path, task: str, cost_limit: float, every: int = 20_00
             continue
         run = f"{progress.parents[2].name} {progress.parent.name}"
         for r in [r for r in evals if int(r["step"]) % every == 0 or r is evals[-1]]:
+            bc_lambda = f"{float(r['bc_lambda']):.3g}" if r.get("bc_lambda") else ""
             lines.append(f"| {run} | {int(r['step']) // 1000}k | {float(r['cost_q']):.1f} | "
                          f"{float(r['cost_q_above_bound']):.0%} | {float(r['relabeled']):.0%} | "
                          f"{float(r['norm_reward_mean']):.2f} | {float(r['norm_cost_mean']):.2f} | "
-                         f"{float(r['mc_cost_q']):.1f} vs {float(r['mc_cost_return']):.1f} |")
+                         f"{float(r['mc_cost_q']):.1f} vs {float(r['mc_cost_return']):.1f} | "
+                         f"{float(r['q']):.0f} | {bc_lambda} |")
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 
