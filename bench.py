@@ -169,6 +169,9 @@ def run_command(command: list[str], out: str) -> tuple[int, str]:
     This is the body of a Ray task. Cancelling the task raises KeyboardInterrupt here, which is passed on to the
     run as SIGTERM (which the scripts handle themselves, whatever signal settings the Ray worker passes on), so
     the run saves its checkpoint before it exits."""
+    # Ray's cancel arrives as SIGINT; a worker of a sweep started in the background (nohup ... &) inherits SIGINT
+    # ignored, and the run would then go on to its end
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     log_path = Path(out) / "stdout.log"
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with log_path.open("a") as log:
@@ -230,7 +233,10 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
     except (KeyboardInterrupt, carl.Terminated) as stop:
         for ref in pending:
             ray.cancel(ref)  # a KeyboardInterrupt inside each task: its run gets SIGTERM and saves a checkpoint
-        ray.wait(list(pending), num_returns=len(pending), timeout=120)
+        _, not_stopped = ray.wait(list(pending), num_returns=len(pending), timeout=120)
+        if not_stopped:
+            print(f"\n{len(not_stopped)} runs did not stop within 120 s; they may have lost work since their last "
+                  "checkpoint", file=sys.stderr)
         print("\ninterrupted: running runs saved checkpoints; rerun the same command to continue", file=sys.stderr)
         raise SystemExit(143 if isinstance(stop, carl.Terminated) else 130)
     finally:

@@ -141,7 +141,7 @@ def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, capsys):
 @pytest.mark.parametrize("signum, code", [("SIGINT", 130), ("SIGTERM", 143)])
 def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, signum, code):
     """Ctrl-C or SIGTERM on the sweep cancels its Ray tasks; each run saves a checkpoint; the same command then
-    finishes it."""
+    finishes it. The SIGTERM sweep starts with SIGINT ignored, as a background job (nohup ... &) does."""
     import signal
     import subprocess
     import sys
@@ -151,7 +151,9 @@ def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, signu
     out = tmp_path / "sweep"
     sweep = [sys.executable, str(bench.ROOT / "bench.py"), "--preset", "smoke", "--methods", "CARL", "TD3-BC",
              "--cost-limits", "--dataset", f"CarRun={dataset}", "--out", str(out), "--workers", "2"]
-    proc = subprocess.Popen([*sweep, "--steps", "20000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    as_background_job = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if signum == "SIGTERM" else None
+    proc = subprocess.Popen([*sweep, "--steps", "20000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=as_background_job)
     checkpoints = [out / "CarRun" / method / "kappa5" / "seed10" / "checkpoint.pt" for method in ("CARL", "TD3-BC")]
     deadline = time.time() + 240
     while not all(path.exists() for path in checkpoints) and time.time() < deadline:
@@ -161,6 +163,8 @@ def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, signu
     assert proc.returncode == code, stderr
     steps = [torch_load_step(path) for path in checkpoints]
     assert all(100 <= step < 20000 for step in steps), steps
+    for path in checkpoints:  # each run itself was stopped (SIGTERM from its Ray task), not killed or left running
+        assert "interrupted at step" in (path.parent / "stdout.log").read_text()
     # the same sweep with a shorter budget, so that the interrupted runs resume and finish at once
     finished = subprocess.run([*sweep, "--steps", "400"], capture_output=True, text=True, timeout=300)
     assert finished.returncode == 0, finished.stderr
