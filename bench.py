@@ -234,10 +234,9 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
         for ref in pending:
             ray.cancel(ref)  # a KeyboardInterrupt inside each task: its run gets SIGTERM and saves a checkpoint
         _, not_stopped = ray.wait(list(pending), num_returns=len(pending), timeout=120)
-        if not_stopped:
-            print(f"\n{len(not_stopped)} runs did not stop within 120 s; they may have lost work since their last "
-                  "checkpoint", file=sys.stderr)
-        print("\ninterrupted: running runs saved checkpoints; rerun the same command to continue", file=sys.stderr)
+        saved = (f"{len(not_stopped)} runs did not stop within 120 s, so they lose what came after their last "
+                 "periodic checkpoint" if not_stopped else "running runs saved checkpoints")
+        print(f"\ninterrupted: {saved}; rerun the same command to continue", file=sys.stderr)
         raise SystemExit(143 if isinstance(stop, carl.Terminated) else 130)
     finally:
         for signum, handler in previous.items():
