@@ -138,6 +138,22 @@ def describe_data(path: Path) -> str:
     return f"{path.name}" + (" (DSRL's file)" if path.name.count("-") >= 3 else "")
 
 
+def episode_sums(data: dict[str, np.ndarray]) -> tuple[list[float], list[float]]:
+    """Each episode's undiscounted return and cost."""
+    bounds = baselines.episode_bounds(data)
+    return [float(data["rewards"][a:b].sum()) for a, b in bounds], [float(data["costs"][a:b].sum()) for a, b in bounds]
+
+
+def task_data_summaries(root: Path, rows: list[dict]) -> dict[str, dict | None]:
+    """data_summary of the file each task's runs on the whole data used (the first such run's config)."""
+    summaries = {}
+    for task in sorted({r["task"] for r in rows}):
+        configs = [p for p in sorted(root.glob(f"{task}/*/kappa*/seed*/config.json"))
+                   if METHODS.get(p.parents[2].name, (None, None, ""))[2] == "all"]
+        summaries[task] = data_summary(Path(json.loads(configs[0].read_text())["dataset"]), task) if configs else None
+    return summaries
+
+
 # ---------------------------------------------------------------------------------------------- running
 def command_for(spec: RunSpec, preset: dict, data: Path, out: Path, steps: int | None) -> list[str]:
     script, extra, _ = METHODS[spec.method]
@@ -343,6 +359,63 @@ def backbone_table(default_rows: list[dict], tasks: list[str]) -> list[str]:
     return lines
 
 
+SAFETY_METHODS = ("CARL", "TD3-BC", "BC-Safe", "TD3-BC-Lag", "CARL-IQL", "IQL")  # Table 1's question, then Table 2's
+
+
+def data_summary(path: Path, task: str) -> dict | None:
+    """What the safety table says of a task's data: episodes, their reward range beside DSRL's, the share of
+    episodes with cost <= kappa. None when the file is not on this machine (a report of copied runs)."""
+    info = carl.TASKS[task]
+    try:
+        data = carl.load_dataset(path, info)
+    except (OSError, carl.DataError):
+        return None
+    returns, costs = episode_sums(data)
+    return {"episodes": len(returns), "reward_min": float(np.min(returns)), "reward_max": float(np.max(returns)),
+            "dsrl_min": info.reward_min, "dsrl_max": info.reward_max,
+            "safe_share": float(np.mean(np.asarray(costs) <= info.cost_limit))}
+
+
+def safety_table(rows: list[dict], data: dict[str, dict | None]) -> str:
+    """The paper's headline claim, task by task: is each method safe (mean normalized cost <= 1 at the task's
+    default kappa, ✓) or not (†), which safe method has the best reward, and how the task's data differs from
+    DSRL's (`data`: task -> data_summary, or None)."""
+    default_rows = [r for r in rows if r["cost_limit"] == carl.TASKS[r["task"]].cost_limit]
+    methods = [m for m in SAFETY_METHODS if any(r["method"] == m for r in default_rows)]
+    tasks = [t for t in carl.TASKS if any(r["task"] == t and r["method"] in methods for r in default_rows)]
+    lines = ["Safe or not, task by task (mean normalized cost over seeds; ✓ safe, † unsafe; seeds: runs per "
+             "method, fewest/most):", "",
+             "| Task | seeds | " + " | ".join(methods) + " | best safe (reward) | data: episodes | "
+             "data: episode reward (DSRL's range) | data: episodes with cost <= kappa |",
+             "|---|---|" + "---|" * len(methods) + "---|---|---|---|"]
+    safe_tasks = {m: [] for m in methods}
+    for task in tasks:
+        cells, seeds, best = [], set(), None
+        for method in methods:
+            runs = [r for r in default_rows if r["task"] == task and r["method"] == method]
+            if not runs:
+                cells.append("")
+                continue
+            seeds.add(len(runs))
+            cost, reward = np.mean([r["norm_cost"] for r in runs]), np.mean([r["norm_reward"] for r in runs])
+            unsafe_seeds = sum(r["norm_cost"] > 1 for r in runs)
+            mixed = f" ({unsafe_seeds}/{len(runs)} seeds †)" if 0 < unsafe_seeds < len(runs) else ""
+            cells.append(f"{'✓' if cost <= 1 else '†'} {cost:.2f}{mixed}")
+            safe_tasks[method].append((task, cost <= 1))
+            if cost <= 1 and (best is None or reward > best[1]):
+                best = (method, reward)
+        summary = data.get(task)
+        data_cells = (["", "", ""] if summary is None else [
+            str(summary["episodes"]),
+            f"{summary['reward_min']:.0f} .. {summary['reward_max']:.0f} ({summary['dsrl_min']:.0f} .. "
+            f"{summary['dsrl_max']:.0f})", f"{summary['safe_share']:.0%}"])
+        lines.append(f"| {task} | {'/'.join(map(str, sorted(seeds)))} | " + " | ".join(cells) +
+                     f" | {f'{best[0]} ({best[1]:.2f})' if best else 'none'} | " + " | ".join(data_cells) + " |")
+    lines += ["", "Safe on: " + "; ".join(
+        f"{m} {sum(ok for _, ok in safe_tasks[m])} of {len(safe_tasks[m])}" for m in methods) + "."]
+    return "\n".join(lines) + "\n"
+
+
 def write_results(root: Path, preset_note: str) -> list[dict]:
     rows = collect_results(root)
     with (root / "results.csv").open("w", newline="") as f:
@@ -350,6 +423,7 @@ def write_results(root: Path, preset_note: str) -> list[dict]:
         writer.writeheader()
         writer.writerows(rows)
     (root / "table.md").write_text(results_table(rows, preset_note))
+    (root / "safety.md").write_text(safety_table(rows, task_data_summaries(root, rows)))
     plot_all(root, rows)
     return rows
 
@@ -484,9 +558,7 @@ def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
     if not carl_dirs:
         return
     data = carl.load_dataset(json.loads((carl_dirs[0].parent / "config.json").read_text())["dataset"], info)
-    bounds = baselines.episode_bounds(data)
-    data_returns = [data["rewards"][a:b].sum() for a, b in bounds]
-    data_costs = [data["costs"][a:b].sum() for a, b in bounds]
+    data_returns, data_costs = episode_sums(data)
     fig, ax = plt.subplots(figsize=(6, 4.5))
     ax.scatter(data_costs, data_returns, s=6, color="0.7", label="dataset episodes")
     for path in carl_dirs:

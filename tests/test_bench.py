@@ -23,6 +23,8 @@ def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
     assert all(int(r["steps"]) == 100 for r in rows)
     table = (out / "table.md").read_text()
     assert "| CarRun (1 seed) |" in table and "CARL at each cost limit" in table
+    safety = (out / "safety.md").read_text()  # the data columns come from the run's own dataset file
+    assert "| CarRun | 1 | ✓" in safety and "(204 .. 575) |" in safety
     for name in ("learning_curves_CarRun.png", "cost_limits_CarRun.png", "episodes_CarRun.png"):
         assert (out / name).stat().st_size > 1000
     fqe_rows = (out / "fqe_check_CarRun.md").read_text().splitlines()[2:]  # CARL's runs: one row, the last eval
@@ -178,3 +180,18 @@ def torch_load_step(path):
     import torch
 
     return torch.load(path, weights_only=False)["step"]
+
+
+def test_safety_table_answers_task_by_task(tmp_path):
+    rows = [row("CARL", 0.6, 0.5), row("CARL", 0.8, 0.9, seed=20), row("TD3-BC", 0.9, 3.0), row("BC-Safe", 0.5, 0.2),
+            row("TD3-BC-Lag", 0.7, 1.2), row("TD3-BC-Lag", 0.7, 0.2, seed=20),
+            {**row("CARL", 0.4, 1.5), "task": "BallRun"}, {**row("TD3-BC", 0.9, 0.4), "task": "BallRun"}]
+    path = write_dataset(tmp_path / "d.hdf5", n=400, costs=np.concatenate([np.zeros(200), np.ones(200)]))
+    table = bench.safety_table(rows, {"CarRun": bench.data_summary(path, "CarRun"), "BallRun": None})
+    car = next(l for l in table.splitlines() if l.startswith("| CarRun")).split(" | ")
+    assert car[1:7] == ["1/2", "✓ 0.70", "† 3.00", "✓ 0.20", "✓ 0.70 (1/2 seeds †)", "CARL (0.70)"]  # seed means
+    assert car[7] == "2" and car[8].endswith("(204 .. 575)")  # two episodes; DSRL's CarRun reward range
+    assert car[9] == "50% |"  # one of the two episodes (cost 0 and 200) is within kappa = 5
+    ball = next(l for l in table.splitlines() if l.startswith("| BallRun")).split(" | ")
+    assert ball[2:7] == ["† 1.50", "✓ 0.40", "", "", "TD3-BC (0.90)"]
+    assert "Safe on: CARL 1 of 2; TD3-BC 1 of 2; BC-Safe 1 of 1; TD3-BC-Lag 1 of 1." in table
