@@ -67,7 +67,7 @@ METHODS = {
     "CARL-unsafe-data": ("carl.py", [], "unsafe"),  # Table 5: trained on episodes with cost > kappa only
 }
 DEFAULT_METHODS = list(METHODS)
-# the FQE variants the cost critic's fix was chosen from (README, "The cost critic at the paper's budget")
+# the FQE variants the cost critic's fix was chosen from (docs/cost_critic.md)
 METHODS |= {
     "CARL-plain-FQE": ("carl.py", ["--no-fqe-bound", "--no-cost-layer-norm"], "all"),  # FQE as first written
     "CARL-bound-only": ("carl.py", ["--no-cost-layer-norm"], "all"),
