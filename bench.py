@@ -78,6 +78,8 @@ METHODS |= {
     "IQL": ("carl.py", ["--no-cost", "--backbone", "iql"], "all"),
     "CARL-IQL": ("carl.py", ["--backbone", "iql"], "all"),
 }
+# Eq. 5 with the per-step discounted budget kappa (1 - gamma^T) / ((1 - gamma) T) in place of kappa (docs/running.md)
+METHODS |= {"CARL-discounted": ("carl.py", ["--threshold", "discounted"], "all")}
 TABLE2 = {"TD3-BC": ("TD3-BC", "CARL"), "IQL": ("IQL", "CARL-IQL")}  # backbone -> (alone, CARL on it)
 EXTRA_COST_LIMITS = [10.0, 20.0, 40.0]  # CARL is also run at these (Table 4, Fig. 2); every method at the task's
 
