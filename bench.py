@@ -361,7 +361,7 @@ def backbone_table(default_rows: list[dict], tasks: list[str]) -> list[str]:
     return lines
 
 
-SAFETY_METHODS = ("CARL", "TD3-BC", "BC-Safe", "TD3-BC-Lag", "CARL-IQL", "IQL")  # Table 1's question, then Table 2's
+SAFETY_METHODS = ("CARL", "TD3-BC", "BC-Safe", "TD3-BC-Lag", "CARL-IQL", "IQL", "CARL-discounted")  # Table 1, Table 2, then ours
 
 
 def data_summary(path: Path, task: str) -> dict | None:
