@@ -13,7 +13,8 @@
 A sweep runs every (task, method, seed, cost limit) in its own directory under --out, each as a Ray task of
 1 CPU (one torch thread) on a local Ray instance or, with --ray, on a cluster; finished runs are skipped and
 interrupted ones resumed, so rerunning a sweep continues it. Results: results.csv (a row per run), table.md (laid out like the paper's Table 1, and with
-IQL runs (--methods IQL CARL-IQL) Table 2's comparison of the two backbones), and PNGs.
+IQL runs (--methods IQL CARL-IQL) Table 2's comparison of the two backbones), safety.md (each method safe or not, task by task,
+beside the data's reward range and safe share), and PNGs.
 """
 from __future__ import annotations
 
@@ -920,7 +921,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--ray", metavar="ADDRESS", help="join a running Ray cluster (auto: the one this machine belongs to; "
                                                     "default: start a local Ray instance)")
     p.add_argument("--gpus-per-run", type=float, default=0.0, help="GPU share each run asks Ray for (default: 0)")
-    p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md and plots")
+    p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md, safety.md and plots")
     p.add_argument("--dry-run", action="store_true", help="print the runs still to do, their commands and the total "
                                                           "updates, and exit")
     p.add_argument("--throughput", action="store_true", help="measure updates/s and exit")
@@ -1011,7 +1012,8 @@ def main(argv=None) -> None:
             print(f"{len(failed)} runs failed; rerun to retry them", file=sys.stderr)
     rows = write_results(root, note)
     print((root / "table.md").read_text())
-    print(f"{len(rows)} finished runs; results in {root / 'results.csv'}, {root / 'table.md'} and PNGs in {root}")
+    print(f"{len(rows)} finished runs; results in {root / 'results.csv'}, {root / 'table.md'}, "
+          f"{root / 'safety.md'} (safe or not, task by task) and PNGs in {root}")
 
 
 if __name__ == "__main__":
