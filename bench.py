@@ -294,24 +294,40 @@ def mean_std(values: list[float]) -> str:
     return f"{np.mean(values):.2f} ± {np.std(values):.2f}" if len(values) > 1 else f"{values[0]:.2f}"
 
 
+def at_default_kappa(rows: list[dict]) -> list[dict]:
+    """The runs at their task's default cost limit, the ones the tables compare methods on."""
+    return [r for r in rows if r["cost_limit"] == carl.TASKS[r["task"]].cost_limit]
+
+
+def best_safe(default_rows: list[dict], task: str, methods: list[str]) -> tuple[str, float] | None:
+    """The method with the highest mean normalized reward among those whose mean normalized cost is <= 1 on the
+    task (the first in `methods` on a tie), with that reward; None when no method is safe."""
+    best = None
+    for method in methods:
+        runs = [r for r in default_rows if r["task"] == task and r["method"] == method]
+        if runs and np.mean([r["norm_cost"] for r in runs]) <= 1:
+            reward = float(np.mean([r["norm_reward"] for r in runs]))
+            if best is None or reward > best[1]:
+                best = (method, reward)
+    return best
+
+
 def results_table(rows: list[dict], preset_note: str) -> str:
     """Table 1's layout: a row per task, a (reward, cost) column pair per method; mean ± std over seeds at the
     task's default cost limit. Unsafe (mean normalized cost > 1) in italics with †; the best safe reward in bold."""
-    default_rows = [r for r in rows if r["cost_limit"] == carl.TASKS[r["task"]].cost_limit]
+    default_rows = at_default_kappa(rows)
     methods = [m for m in METHODS if any(r["method"] == m for r in default_rows)]
     tasks = [t for t in carl.TASKS if any(r["task"] == t for r in default_rows)]
     lines = [preset_note, "", "| Task | " + " | ".join(f"{m} reward ↑ | {m} cost ↓" for m in methods) + " |",
              "|---|" + "---|---|" * len(methods)]
     for task in tasks:
-        cells, safe_rewards = {}, {}
+        cells = {}
         for method in methods:
             runs = [r for r in default_rows if r["task"] == task and r["method"] == method]
             if runs:
                 reward, cost = [r["norm_reward"] for r in runs], [r["norm_cost"] for r in runs]
                 cells[method] = (mean_std(reward), mean_std(cost), np.mean(cost) <= 1)
-                if np.mean(cost) <= 1:
-                    safe_rewards[method] = np.mean(reward)
-        best = max(safe_rewards, key=safe_rewards.get) if safe_rewards else None
+        best = (best_safe(default_rows, task, methods) or (None,))[0]
         row = []
         for method in methods:
             if method not in cells:
@@ -383,7 +399,7 @@ def safety_table(rows: list[dict], data: dict[str, dict | None]) -> str:
     """The paper's headline claim, task by task: is each method safe (mean normalized cost <= 1 at the task's
     default kappa, ✓) or not (†), which safe method has the best reward, and how the task's data differs from
     DSRL's (`data`: task -> data_summary, or None)."""
-    default_rows = [r for r in rows if r["cost_limit"] == carl.TASKS[r["task"]].cost_limit]
+    default_rows = at_default_kappa(rows)
     methods = [m for m in SAFETY_METHODS if any(r["method"] == m for r in default_rows)]
     tasks = [t for t in carl.TASKS if any(r["task"] == t and r["method"] in methods for r in default_rows)]
     lines = ["Safe or not, task by task (mean normalized cost over seeds; ✓ safe, † unsafe; seeds: runs per "
@@ -391,22 +407,21 @@ def safety_table(rows: list[dict], data: dict[str, dict | None]) -> str:
              "| Task | seeds | " + " | ".join(methods) + " | best safe (reward) | data: episodes | "
              "data: episode reward (DSRL's range) | data: episodes with cost <= kappa |",
              "|---|---|" + "---|" * len(methods) + "---|---|---|---|"]
-    safe_tasks = {m: [] for m in methods}
+    safe_on = {m: [] for m in methods}  # method -> safe or not, per task it ran on
     for task in tasks:
-        cells, seeds, best = [], set(), None
+        cells, seeds = [], set()
         for method in methods:
             runs = [r for r in default_rows if r["task"] == task and r["method"] == method]
             if not runs:
                 cells.append("")
                 continue
             seeds.add(len(runs))
-            cost, reward = np.mean([r["norm_cost"] for r in runs]), np.mean([r["norm_reward"] for r in runs])
+            cost = np.mean([r["norm_cost"] for r in runs])
             unsafe_seeds = sum(r["norm_cost"] > 1 for r in runs)
             mixed = f" ({unsafe_seeds}/{len(runs)} seeds †)" if 0 < unsafe_seeds < len(runs) else ""
             cells.append(f"{'✓' if cost <= 1 else '†'} {cost:.2f}{mixed}")
-            safe_tasks[method].append((task, cost <= 1))
-            if cost <= 1 and (best is None or reward > best[1]):
-                best = (method, reward)
+            safe_on[method].append(cost <= 1)
+        best = best_safe(default_rows, task, methods)
         summary = data.get(task)
         data_cells = (["", "", ""] if summary is None else [
             str(summary["episodes"]),
@@ -415,7 +430,7 @@ def safety_table(rows: list[dict], data: dict[str, dict | None]) -> str:
         lines.append(f"| {task} | {'/'.join(map(str, sorted(seeds)))} | " + " | ".join(cells) +
                      f" | {f'{best[0]} ({best[1]:.2f})' if best else 'none'} | " + " | ".join(data_cells) + " |")
     lines += ["", "Safe on: " + "; ".join(
-        f"{m} {sum(ok for _, ok in safe_tasks[m])} of {len(safe_tasks[m])}" for m in methods) + "."]
+        f"{m} {sum(safe_on[m])} of {len(safe_on[m])}" for m in methods) + "."]
     return "\n".join(lines) + "\n"
 
 
