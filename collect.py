@@ -64,6 +64,13 @@ DEFAULT_ENV_STEPS = {
     "SwimmerVelocity": 5_000_000,
 }
 
+# Per-task departures from CollectConfig's learner defaults, each tried by a build (docs/datasets.md). Swimmer: its
+# reward is a slow forward drift that PPO at gamma 0.99 barely sees (gamma 0.9999 is RL Zoo's setting for
+# Swimmer), and its untrained episodes already cost more than the cost max, so one learner sweeps down to 0.
+TASK_LEARNER_SETTINGS: dict[str, dict] = {
+    "SwimmerVelocity": {"ppo_gamma": 0.9999, "limit_end": (0.0, 1.0)},
+}
+
 
 # ----------------------------------------------------------------------------------------------
 # Settings of one build
@@ -83,6 +90,7 @@ class CollectConfig:
     limit_end: tuple[float, ...] = (0.1, 1.0)
     lagrange_lr: float = 0.02  # lambda += lr * (mean episode cost - limit), once per rollout
     lagrange_max: float = 50.0
+    ppo_gamma: float = 0.99  # the learner's discount (PPO and its reward normalization)
     reward_range: str = "all"  # "dsrl": keep only episodes with reward in DSRL's [R_min, R_max] of the task
 
     def steps_total(self) -> int:
@@ -90,6 +98,11 @@ class CollectConfig:
 
     def target_episodes(self, task: carl.Task) -> int:
         return task.dsrl_episodes if self.episodes is None else self.episodes
+
+
+def task_config(task_name: str, **options) -> CollectConfig:
+    """A build's settings: CollectConfig's defaults, the task's TASK_LEARNER_SETTINGS, then `options`."""
+    return CollectConfig(task=task_name, **{**TASK_LEARNER_SETTINGS.get(task_name, {}), **options})
 
 
 @dataclass
@@ -187,10 +200,11 @@ def make_learner(task: carl.Task, cfg: CollectConfig, worker: int, seed: int):
 
     recorder = recording_env_class()
     venv = DummyVecEnv([lambda: recorder(carl.make_env(task)) for _ in range(cfg.envs_per_worker)])
-    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=0.99)
+    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg.ppo_gamma)
     n_steps = max(2048 // cfg.envs_per_worker, 64)
     return PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=256, n_epochs=10, learning_rate=3e-4,
-               gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, seed=seed, device="cpu", verbose=0,
+               gamma=cfg.ppo_gamma, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, seed=seed, device="cpu",
+               verbose=0,
                policy_kwargs={"net_arch": [64, 64], "log_std_init": -0.5})
 
 
@@ -378,6 +392,8 @@ def build_summary(task: carl.Task, cfg: CollectConfig, collected: list[Episode],
     best = max(e.reward for e in kept) if kept else float("nan")
     return {"task": cfg.task, "env_id": task.env_id, "seed": cfg.seed, "env_steps": cfg.steps_total(),
             "workers": cfg.workers, "seconds": round(seconds, 1), "cost_max_kept": task.cost_max,
+            "grid": [cfg.cost_bins, cfg.reward_bins], "ppo_gamma": cfg.ppo_gamma,
+            "cost_limit_sweeps": [list(learner_limits(cfg, task, i)) for i in range(len(cfg.limit_start))],
             "dataset": episode_stats(kept), "collected": episode_stats(collected),
             "dsrl_reward_max": task.reward_max, "reward_max_vs_dsrl": best / task.reward_max,
             "version": carl.__version__}
@@ -453,12 +469,15 @@ def episodes_from_file(path: Path, task: carl.Task) -> list[Episode]:
 
 def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_steps: int | None = None,
                   workers: int = 2, episodes: int | None = None, progress: bool = True,
-                  reward_range: str = "all", source: Path | None = None) -> Path:
+                  reward_range: str = "all", source: Path | None = None, cost_bins: int = 20,
+                  reward_bins: int = 20) -> Path:
     """Collect (or read `source`), filter and balance, write <out> (default: carl.cached_dataset_path) and
     return its path."""
     task = carl.get_task(task_name)
-    cfg = CollectConfig(task=task_name, seed=seed, env_steps=env_steps, workers=workers, episodes=episodes,
-                        reward_range=reward_range)
+    cfg = task_config(task_name, seed=seed, env_steps=env_steps, workers=workers, episodes=episodes,
+                      reward_range=reward_range, cost_bins=cost_bins, reward_bins=reward_bins)
+    if cfg.cost_bins < 1 or cfg.reward_bins < 1:
+        raise ValueError("cost_bins and reward_bins must be >= 1")
     if cfg.steps_total() < 1 or cfg.workers < 1:
         raise ValueError("env_steps and workers must be >= 1")
     out = Path(out) if out is not None else carl.cached_dataset_path(task)
@@ -481,7 +500,8 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
     kept_mask[keep] = True
     plot_episodes(out.with_name(out.name + ".png"), task, collected, kept_mask)
     attrs = {"task": task_name, "env_id": task.env_id, "seed": seed, "env_steps": cfg.steps_total(),
-             "episodes": len(kept), "reward_range": reward_range, "version": carl.__version__,
+             "episodes": len(kept), "reward_range": reward_range, "grid": f"{cfg.cost_bins}x{cfg.reward_bins}",
+             "version": carl.__version__,
              "builder": "collect.py (SB3 PPO-Lagrangian)"}
     if source:
         summary |= {"source": Path(source).name, "source_sha256": carl.file_sha256(source)}
@@ -514,6 +534,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--reward-range", choices=["all", "dsrl"], default="all",
                    help="episodes kept by reward: all (default), or dsrl: only those inside DSRL's [R_min, R_max] "
                         "of the task, as DSRL's own files are (drops the early, near-random episodes below R_min)")
+    p.add_argument("--cost-bins", type=int, default=20,
+                   help="cost axis of the balancing grid, over [0, the task's cost max] (default: 20)")
+    p.add_argument("--reward-bins", type=int, default=20,
+                   help="reward axis of the balancing grid, over the episodes' reward range (default: 20)")
     p.add_argument("--source", type=Path, metavar="FILE",
                    help="filter and balance the episodes of this DSRL-layout file instead of collecting new ones")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -530,6 +554,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--workers must be >= 1")
     if args.episodes is not None and args.episodes < 0:
         p.error("--episodes must be >= 0")
+    if args.cost_bins < 1 or args.reward_bins < 1:
+        p.error("--cost-bins and --reward-bins must be >= 1")
     if args.source and not args.source.is_file():
         p.error(f"--source {args.source}: no such file")
     if args.source and args.out is None:
@@ -543,7 +569,8 @@ def main(argv: list[str] | None = None) -> None:
     try:
         path = build_dataset(args.task, out=Path(args.out) if args.out else None, seed=args.seed,
                              env_steps=args.env_steps, workers=args.workers, episodes=args.episodes,
-                             progress=not args.no_progress, reward_range=args.reward_range, source=args.source)
+                             progress=not args.no_progress, reward_range=args.reward_range, source=args.source,
+                             cost_bins=args.cost_bins, reward_bins=args.reward_bins)
     except (KeyboardInterrupt, carl.Terminated) as stop:
         print("\ninterrupted; no dataset written", file=sys.stderr)
         raise SystemExit(143 if isinstance(stop, carl.Terminated) else 130)

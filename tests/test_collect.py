@@ -13,7 +13,7 @@ import baselines
 import carl
 import collect
 
-CAR = carl.get_task("CarRun")
+CAR, SWIMMER = carl.get_task("CarRun"), carl.get_task("SwimmerVelocity")
 
 
 def fake_episode(length: int, rng: np.random.Generator, cost: float = 0.0, terminal: bool = False,
@@ -151,7 +151,8 @@ def test_lagrange_update_and_limit_sweep():
 # The command line
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("argv", [["--task", "Nope"], ["--task", "CarRun", "--env-steps", "0"],
-                                  ["--task", "CarRun", "--workers", "0"], []])
+                                  ["--task", "CarRun", "--workers", "0"], ["--task", "CarRun", "--cost-bins", "0"],
+                                  []])
 def test_bad_arguments_exit_nonzero(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         collect.main(argv)
@@ -181,6 +182,35 @@ def test_source_with_dsrl_reward_range_keeps_only_episodes_inside_it(tmp_path):
         assert f.attrs["source_sha256"] == carl.file_sha256(source)
     summary = json.loads((tmp_path / "in_range.hdf5.summary.json").read_text())
     assert summary["collected"]["episodes"] == 12 and summary["dataset"]["episodes"] == 8
+
+
+def test_grid_options_set_the_balancing_grid(tmp_path):
+    """On a 1 x 1 grid every episode shares one cell, so the cap is the target itself; on the default 20 x 20
+    grid the 12 episodes (costs 0 .. 33, rewards 0 / 300 / 500) fill sparse cells and all are kept."""
+    rng = np.random.default_rng(0)
+    logged = [fake_episode(CAR.max_steps, rng, cost=3 * i) for i in range(12)]
+    for i, episode in enumerate(logged):
+        episode.rewards[:] = [0.0, 300.0, 500.0][i % 3] / CAR.max_steps
+    source = collect.save_dataset(tmp_path / "all.hdf5", collect.assemble(logged))
+    for bins, kept in [(["--cost-bins", "1", "--reward-bins", "1"], 5), ([], 12)]:
+        out = tmp_path / f"grid{len(bins)}.hdf5"
+        collect.main(["--task", "CarRun", "--source", str(source), "--out", str(out), "--episodes", "5", *bins])
+        summary = json.loads(out.with_name(out.name + ".summary.json").read_text())
+        assert summary["dataset"]["episodes"] == kept
+        assert summary["grid"] == ([1, 1] if bins else [20, 20])
+
+
+def test_task_learner_settings_reach_the_learner():
+    """SwimmerVelocity's PPO discount and cost-limit sweep come from TASK_LEARNER_SETTINGS; other tasks keep
+    CollectConfig's defaults; options given to a build still win."""
+    settings = set().union(*map(set, collect.TASK_LEARNER_SETTINGS.values()))
+    assert settings <= set(collect.CollectConfig.__annotations__)
+    assert set(collect.TASK_LEARNER_SETTINGS) <= set(carl.TASKS)
+    swimmer = collect.task_config("SwimmerVelocity", seed=3)
+    assert swimmer.ppo_gamma == 0.9999 and swimmer.seed == 3
+    assert collect.learner_limits(swimmer, SWIMMER, 0) == (SWIMMER.cost_max, 0.0)
+    assert collect.task_config("CarRun").ppo_gamma == 0.99
+    assert collect.task_config("SwimmerVelocity", ppo_gamma=0.9).ppo_gamma == 0.9
 
 
 @pytest.mark.parametrize("argv, message", [
