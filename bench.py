@@ -147,13 +147,18 @@ def episode_sums(data: dict[str, np.ndarray]) -> tuple[list[float], list[float]]
     return [float(data["rewards"][a:b].sum()) for a, b in bounds], [float(data["costs"][a:b].sum()) for a, b in bounds]
 
 
-def task_data_summaries(root: Path, rows: list[dict]) -> dict[str, dict | None]:
-    """data_summary of the file each task's runs on the whole data used (the first such run's config)."""
+def task_data_summaries(rows: list[dict]) -> dict[str, dict | None]:
+    """Per task, the data columns of its first row on the whole data (a method not run on a filtered copy), as
+    data_summary gives them; None where no such row has them (its file was not on the machine that ran it)."""
     summaries = {}
     for task in sorted({r["task"] for r in rows}):
-        configs = [p for p in sorted(root.glob(f"{task}/*/kappa*/seed*/config.json"))
-                   if METHODS.get(p.parents[2].name, (None, None, ""))[2] == "all"]
-        summaries[task] = data_summary(Path(json.loads(configs[0].read_text())["dataset"]), task) if configs else None
+        whole = [r for r in rows if r["task"] == task and METHODS.get(r["method"], (None, None, ""))[2] == "all"
+                 and r.get("data_episodes") not in (None, "")]
+        info = carl.TASKS[task]
+        summaries[task] = None if not whole else {
+            "episodes": int(whole[0]["data_episodes"]), "reward_min": float(whole[0]["data_reward_min"]),
+            "reward_max": float(whole[0]["data_reward_max"]), "safe_share": float(whole[0]["data_safe_share"]),
+            "dsrl_min": info.reward_min, "dsrl_max": info.reward_max}
     return summaries
 
 
@@ -267,11 +272,14 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
 
 # ---------------------------------------------------------------------------------------------- results
 RESULT_FIELDS = ["task", "method", "cost_limit", "seed", "steps", "norm_reward", "norm_cost", "safe", "return", "cost",
-                 "eval_episodes", "train_time_s", "dataset", "dataset_sha256", "data_source"]
+                 "eval_episodes", "train_time_s", "dataset", "dataset_sha256", "data_source", "data_episodes",
+                 "data_reward_min", "data_reward_max", "data_safe_share"]
+NUMERIC_FIELDS = {"cost_limit": float, "seed": int, "steps": int, "norm_reward": float, "norm_cost": float,
+                  "return": float, "cost": float, "eval_episodes": int}
 
 
 def collect_results(root: Path) -> list[dict]:
-    rows = []
+    rows, summaries = [], {}  # summaries: (dataset path, task) -> data_summary, read once per file
     for eval_path in sorted(root.glob("*/*/kappa*/seed*/eval.json")):
         run_dir = eval_path.parent
         result = json.loads(eval_path.read_text())
@@ -286,7 +294,40 @@ def collect_results(root: Path) -> list[dict]:
             "dataset": Path(config["dataset"]).name, "dataset_sha256": config.get("dataset_sha256", ""),
             "data_source": describe_data(Path(config["dataset"])),
         })
+        key = (config["dataset"], result["task"])
+        if key not in summaries:
+            summaries[key] = data_summary(Path(config["dataset"]), result["task"])
+        summary = summaries[key] or {}
+        rows[-1] |= {f"data_{name}": summary.get(name, "")
+                     for name in ("episodes", "reward_min", "reward_max", "safe_share")}
     return rows
+
+
+def read_results(path: Path) -> list[dict]:
+    """The rows of a results.csv (this or another machine's), typed as collect_results makes them."""
+    rows = []
+    for raw in csv.DictReader(path.open()):
+        row = {field: raw.get(field, "") for field in RESULT_FIELDS}
+        row |= {field: cast(row[field]) for field, cast in NUMERIC_FIELDS.items()}
+        rows.append(row | {"safe": row["safe"] == "True"})
+    return rows
+
+
+def merge_results(local: list[dict], others: list[dict]) -> list[dict]:
+    """`local` plus the rows of `others` that keep one dataset per task: a task this sweep has not run, or the
+    same file (dataset_sha256) as its runs here (else the first file `others` has for it); a (task, method,
+    cost limit, seed) run here wins."""
+    local_data = {r["task"]: r["dataset_sha256"] for r in local}
+    have = {(r["task"], r["method"], r["cost_limit"], r["seed"]) for r in local}
+    merged = list(local)
+    for row in others:
+        key = (row["task"], row["method"], row["cost_limit"], row["seed"])
+        same_data = local_data.get(row["task"], row["dataset_sha256"]) == row["dataset_sha256"]
+        if same_data and key not in have:
+            merged.append(row)
+            have.add(key)
+            local_data.setdefault(row["task"], row["dataset_sha256"])
+    return merged
 
 
 def mean_std(values: list[float]) -> str:
@@ -434,15 +475,18 @@ def safety_table(rows: list[dict], data: dict[str, dict | None]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_results(root: Path, preset_note: str) -> list[dict]:
-    rows = collect_results(root)
+def write_results(root: Path, preset_note: str, merge: list[Path] = ()) -> list[dict]:
+    """results.csv, table.md, safety.md and the plots of the runs under `root`; the tables and results.csv also
+    hold the rows of the `merge` files that merge_results keeps (plots only the runs here)."""
+    local = collect_results(root)
+    rows = merge_results(local, [row for path in merge for row in read_results(path)])
     with (root / "results.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, RESULT_FIELDS)
         writer.writeheader()
         writer.writerows(rows)
     (root / "table.md").write_text(results_table(rows, preset_note))
-    (root / "safety.md").write_text(safety_table(rows, task_data_summaries(root, rows)))
-    plot_all(root, rows)
+    (root / "safety.md").write_text(safety_table(rows, task_data_summaries(rows)))
+    plot_all(root, local)
     return rows
 
 
@@ -937,6 +981,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                                                     "default: start a local Ray instance)")
     p.add_argument("--gpus-per-run", type=float, default=0.0, help="GPU share each run asks Ray for (default: 0)")
     p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md, safety.md and plots")
+    p.add_argument("--merge", type=Path, nargs="+", default=[], metavar="CSV",
+                   help="also put in the tables the rows of these results.csv files (other machines' sweeps) "
+                        "for tasks not run here or run on the same dataset file; runs here win")
     p.add_argument("--dry-run", action="store_true", help="print the runs still to do, their commands and the total "
                                                           "updates, and exit")
     p.add_argument("--throughput", action="store_true", help="measure updates/s and exit")
@@ -959,6 +1006,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in args.methods:
         if name not in METHODS:
             p.error(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+    for path in args.merge:
+        if not path.is_file():
+            p.error(f"--merge {path}: no such file")
     if args.gpus_per_run < 0:
         p.error("--gpus-per-run must be >= 0")
     if args.workers < 1:
@@ -1025,7 +1075,7 @@ def main(argv=None) -> None:
         failed = run_sweep(jobs, args.ray, args.workers, args.gpus_per_run) if jobs else []
         if failed:
             print(f"{len(failed)} runs failed; rerun to retry them", file=sys.stderr)
-    rows = write_results(root, note)
+    rows = write_results(root, note, args.merge)
     print((root / "table.md").read_text())
     print(f"{len(rows)} finished runs; results in {root / 'results.csv'}, {root / 'table.md'}, "
           f"{root / 'safety.md'} (safe or not, task by task) and PNGs in {root}")

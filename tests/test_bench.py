@@ -195,3 +195,41 @@ def test_safety_table_answers_task_by_task(tmp_path):
     ball = next(l for l in table.splitlines() if l.startswith("| BallRun")).split(" | ")
     assert ball[2:7] == ["† 1.50", "✓ 0.40", "", "", "TD3-BC (0.90)"]
     assert "Safe on: CARL 1 of 2; TD3-BC 1 of 2; BC-Safe 1 of 1; TD3-BC-Lag 1 of 1." in table
+
+
+def test_report_merges_other_machines_results_one_dataset_per_task(tmp_path, capsys):
+    """--merge adds another machine's rows for tasks not run here, or run on the same file (sha256); a run here
+    wins, and a row on a different file of a task run here is left out. The safety table's data columns come
+    from the rows themselves, so they survive the move."""
+    def result(task, method, sha, seed=10, **data):
+        return {**row(method, 0.5, 0.4, seed), "task": task, "cost_limit": carl.TASKS[task].cost_limit,
+                "steps": 100, "safe": True, "return": 1.0, "cost": 2.0, "eval_episodes": 1, "dataset_sha256": sha,
+                **{f"data_{k}": v for k, v in data.items()}}
+
+    local = [result("CarRun", "CARL", "aaa")]
+    others = [{**result("CarRun", "CARL", "aaa"), "norm_reward": 0.1}, result("CarRun", "TD3-BC", "aaa"),
+              result("CarRun", "BC-Safe", "bbb"),
+              result("BallRun", "CARL", "ccc", episodes=940, reward_min=26.0, reward_max=1300.0, safe_share=0.25)]
+    other_csv = tmp_path / "other.csv"
+    with other_csv.open("w", newline="") as f:
+        writer = csv.DictWriter(f, bench.RESULT_FIELDS, restval="")
+        writer.writeheader()
+        writer.writerows(others)
+    read = bench.read_results(other_csv)
+    assert read[3]["seed"] == 10 and read[3]["norm_cost"] == 0.4 and read[3]["safe"] is True
+
+    merged = bench.merge_results(local, read)
+    assert [(r["task"], r["method"], r["norm_reward"]) for r in merged] == [
+        ("CarRun", "CARL", 0.5), ("CarRun", "TD3-BC", 0.5), ("BallRun", "CARL", 0.5)]
+    summaries = bench.task_data_summaries(merged)
+    assert summaries["CarRun"] is None and summaries["BallRun"]["episodes"] == 940
+
+    out = tmp_path / "runs"
+    out.mkdir()
+    bench.main(["--report", "--out", str(out), "--merge", str(other_csv)])
+    ball = next(l for l in (out / "safety.md").read_text().splitlines() if l.startswith("| BallRun"))
+    assert ball.endswith("| 940 | 26 .. 1300 (26 .. 1327) | 25% |")
+    assert len(list(csv.DictReader((out / "results.csv").open()))) == 3  # CarRun CARL, TD3-BC (same file), BallRun
+    with pytest.raises(SystemExit) as stop:
+        bench.main(["--report", "--out", str(out), "--merge", str(tmp_path / "none.csv")])
+    assert stop.value.code == 2 and "no such file" in capsys.readouterr().err
