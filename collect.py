@@ -45,12 +45,9 @@ DEFAULT_ENV_STEPS = {
     "CarCircle": 1_000_000,
     "DroneCircle": 1_000_000,
     "AntCircle": 2_000_000,
-    # Safety-Gymnasium: NOT MEASURED YET. Sized from the random-action env speeds on one core (Circle ~400/s,
-    # Goal1 ~550/s, Goal2 ~300-350/s, AntVelocity >= 3,000/s, HalfCheetah and Swimmer ~13,000/s) plus ~0.45 ms
-    # of PPO and logging per step and learner (what the Bullet builds above spent on a quiet machine), for
-    # <= 60 min on 2 cores (navigation) and <= 30 min (velocity, where the target is a best episode >= 80% of
-    # DSRL's R_max); estimates, quiet machine: Circle ~50, Goal1 ~47, Goal2 ~45, Ant ~26, HalfCheetah and
-    # Swimmer ~22 min.
+    # Safety-Gymnasium, sized for <= 60 min on 2 cores (navigation) and <= 30 min (Velocity). Measured builds here
+    # (docs/datasets.md): PointCircle1 10, CarCircle1 13, PointGoal1 20, CarGoal1 27, HalfCheetahVelocity 12,
+    # AntVelocity 18, SwimmerVelocity 15 min; the Circle2 and Goal2 budgets are not measured.
     "CarCircle1": 2_000_000,
     "CarCircle2": 2_000_000,
     "PointCircle1": 2_000_000,
