@@ -63,7 +63,8 @@ DEFAULT_ENV_STEPS = {
 
 # Per-task departures from CollectConfig's learner defaults, each tried by a build (docs/datasets.md). Swimmer: its
 # reward is a slow forward drift that PPO at gamma 0.99 barely sees (gamma 0.9999 is RL Zoo's setting for
-# Swimmer), and its untrained episodes already cost more than the cost max, so one learner sweeps down to 0.
+# Swimmer), and no learner was held near cost 0; with these, 15.6% of the episodes cost <= 10 (was 5.5%), while the
+# best episode is still 41% of DSRL's R_max.
 TASK_LEARNER_SETTINGS: dict[str, dict] = {
     "SwimmerVelocity": {"ppo_gamma": 0.9999, "limit_end": (0.0, 1.0)},
 }
