@@ -156,8 +156,7 @@ def task_data_summaries(rows: list[dict]) -> dict[str, dict | None]:
                  and r.get("data_episodes") not in (None, "")]
         info = carl.TASKS[task]
         summaries[task] = None if not whole else {
-            "episodes": int(whole[0]["data_episodes"]), "reward_min": float(whole[0]["data_reward_min"]),
-            "reward_max": float(whole[0]["data_reward_max"]), "safe_share": float(whole[0]["data_safe_share"]),
+            **{name: cast(whole[0][f"data_{name}"]) for name, cast in DATA_FIELDS.items()},
             "dsrl_min": info.reward_min, "dsrl_max": info.reward_max}
     return summaries
 
@@ -272,8 +271,9 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
 
 # ---------------------------------------------------------------------------------------------- results
 RESULT_FIELDS = ["task", "method", "cost_limit", "seed", "steps", "norm_reward", "norm_cost", "safe", "return", "cost",
-                 "eval_episodes", "train_time_s", "dataset", "dataset_sha256", "data_source", "data_episodes",
-                 "data_reward_min", "data_reward_max", "data_safe_share"]
+                 "eval_episodes", "train_time_s", "dataset", "dataset_sha256", "data_source"]
+DATA_FIELDS = {"episodes": int, "reward_min": float, "reward_max": float, "safe_share": float}  # of data_summary
+RESULT_FIELDS += [f"data_{name}" for name in DATA_FIELDS]  # the safety table's data columns travel with the rows
 NUMERIC_FIELDS = {"cost_limit": float, "seed": int, "steps": int, "norm_reward": float, "norm_cost": float,
                   "return": float, "cost": float, "eval_episodes": int}
 
@@ -298,8 +298,7 @@ def collect_results(root: Path) -> list[dict]:
         if key not in summaries:
             summaries[key] = data_summary(Path(config["dataset"]), result["task"])
         summary = summaries[key] or {}
-        rows[-1] |= {f"data_{name}": summary.get(name, "")
-                     for name in ("episodes", "reward_min", "reward_max", "safe_share")}
+        rows[-1] |= {f"data_{name}": summary.get(name, "") for name in DATA_FIELDS}
     return rows
 
 
