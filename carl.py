@@ -1227,7 +1227,9 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         if not (out / "checkpoint.pt").is_file():
             fail(f"{out}: no checkpoint.pt to resume from")
         state = load_checkpoint(out / "checkpoint.pt")
-        cfg = Config(**(state["config"] | {"device": args.device, "steps": args.steps or state["config"]["steps"]}))
+        saved = state["config"]  # the run's own settings; where it runs (device, threads) and --steps may change
+        cfg = Config(**(saved | {"device": args.device, "steps": args.steps or saved["steps"],
+                                 "threads": args.threads or saved["threads"]}))
     else:
         cfg = config_from_args(args, getattr(args, "method", next(iter(learners))))
         out = Path(cfg.out or default_out(cfg))

@@ -344,11 +344,15 @@ def training_columns(rows):
     return [(r["step"], r["critic_loss"], r["actor_loss"], r["cost_loss"], r["relabeled"]) for r in rows]
 
 
-def test_resume_continues_with_the_same_losses(dataset, tmp_path):
+def test_resume_continues_with_the_same_losses(dataset, tmp_path, monkeypatch):
+    """... and takes the thread count of the resuming command line, not the one saved with the run."""
     common = ["--dataset", str(dataset), "--eval-every", "1000", "--checkpoint-every", "100", *SMALL]
     carl.main([*common, "--steps", "200", "--out", str(tmp_path / "straight")])
-    carl.main([*common, "--steps", "100", "--out", str(tmp_path / "split")])
-    carl.main(["--resume", str(tmp_path / "split"), "--steps", "200"])
+    thread_counts = []
+    monkeypatch.setattr(torch, "set_num_threads", thread_counts.append)  # record, keep this process's count
+    carl.main([*common, "--steps", "100", "--threads", "2", "--out", str(tmp_path / "split")])
+    carl.main(["--resume", str(tmp_path / "split"), "--steps", "200", "--threads", "1"])
+    assert thread_counts == [2, 1]
     straight, split = read_progress(tmp_path / "straight"), read_progress(tmp_path / "split")
     assert training_columns(straight) == training_columns(split)
     assert [int(r["step"]) for r in split] == [50, 100, 150, 200]
