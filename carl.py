@@ -1160,8 +1160,9 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
     if len(learners) > 1:
         p.add_argument("--method", choices=list(learners), default=next(iter(learners)), help="which learner")
     add_config_options(p)
-    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its checkpoint with its saved settings (--steps may extend "
-                   "it; --device and --threads are this command's)")
+    p.add_argument("--resume", metavar="DIR",
+                   help="continue the run in DIR from its checkpoint with its saved settings (--steps may "
+                        "extend it; --device and --threads are this command's)")
     p.add_argument("--eval-only", action="store_true", help="evaluate --checkpoint and exit")
     p.add_argument("--checkpoint", metavar="PATH", help="checkpoint for --eval-only")
     args = p.parse_args(argv)
