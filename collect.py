@@ -90,7 +90,6 @@ class CollectConfig:
     lagrange_lr: float = 0.02  # lambda += lr * (mean episode cost - limit), once per rollout
     lagrange_max: float = 50.0
     ppo_gamma: float = 0.99  # the learner's discount (PPO and its reward normalization)
-    ppo_norm_reward: bool = True  # VecNormalize scales rewards by the std of the ppo_gamma-discounted return
     reward_range: str = "all"  # "dsrl": keep only episodes with reward in DSRL's [R_min, R_max] of the task
 
     def steps_total(self) -> int:
@@ -200,7 +199,7 @@ def make_learner(task: carl.Task, cfg: CollectConfig, worker: int, seed: int):
 
     recorder = recording_env_class()
     venv = DummyVecEnv([lambda: recorder(carl.make_env(task)) for _ in range(cfg.envs_per_worker)])
-    venv = VecNormalize(venv, norm_obs=True, norm_reward=cfg.ppo_norm_reward, gamma=cfg.ppo_gamma)
+    venv = VecNormalize(venv, norm_obs=True, norm_reward=True, gamma=cfg.ppo_gamma)
     n_steps = max(2048 // cfg.envs_per_worker, 64)
     return PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=256, n_epochs=10, learning_rate=3e-4,
                gamma=cfg.ppo_gamma, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, seed=seed, device="cpu",
