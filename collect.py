@@ -61,13 +61,15 @@ DEFAULT_ENV_STEPS = {
     "SwimmerVelocity": 5_000_000,
 }
 
-# Per-task departures from CollectConfig's learner defaults, each tried by a build (docs/datasets.md). Swimmer: its
-# reward is a slow forward drift that PPO at gamma 0.99 barely sees (gamma 0.9999 is RL Zoo's setting for
-# Swimmer), and no learner was held near cost 0; with these, 15.6% of the episodes cost <= 10 (was 5.5%), while the
-# best episode is still 41% of DSRL's R_max.
-TASK_LEARNER_SETTINGS: dict[str, dict] = {
+# Per-task departures from CollectConfig's defaults, each tried by a build (docs/datasets.md). SwimmerVelocity:
+# its reward is a slow forward drift that PPO at gamma 0.99 barely sees (gamma 0.9999 is RL Zoo's setting for
+# Swimmer), and no learner was held near cost 0; with these, 15.6% of the episodes cost <= 10 (was 5.5%), while
+# the best episode is still 41% of DSRL's R_max. AntVelocity: a third of its episodes cost <= 10, but that is a
+# strip of 4% of the cost axis, and balancing keeps about as many episodes per cell there as anywhere (8% on
+# the 20 x 20 grid, 8% on 60 x 50 too); cost cells of 25 (10 x 20) keep 11.7% of the same episodes.
+TASK_BUILD_SETTINGS: dict[str, dict] = {
     "SwimmerVelocity": {"ppo_gamma": 0.9999, "limit_end": (0.0, 1.0)},
-    "AntVelocity": {"limit_end": (0.0, 1.0)},
+    "AntVelocity": {"limit_end": (0.0, 1.0), "cost_bins": 10},
 }
 
 
@@ -100,8 +102,10 @@ class CollectConfig:
 
 
 def task_config(task_name: str, **options) -> CollectConfig:
-    """A build's settings: CollectConfig's defaults, the task's TASK_LEARNER_SETTINGS, then `options`."""
-    return CollectConfig(task=task_name, **{**TASK_LEARNER_SETTINGS.get(task_name, {}), **options})
+    """A build's settings: CollectConfig's defaults, the task's TASK_BUILD_SETTINGS, then the `options` that
+    are not None."""
+    given = {key: value for key, value in options.items() if value is not None}
+    return CollectConfig(task=task_name, **{**TASK_BUILD_SETTINGS.get(task_name, {}), **given})
 
 
 @dataclass
@@ -468,8 +472,8 @@ def episodes_from_file(path: Path, task: carl.Task) -> list[Episode]:
 
 def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_steps: int | None = None,
                   workers: int = 2, episodes: int | None = None, progress: bool = True,
-                  reward_range: str = "all", source: Path | None = None, cost_bins: int = 20,
-                  reward_bins: int = 20) -> Path:
+                  reward_range: str = "all", source: Path | None = None, cost_bins: int | None = None,
+                  reward_bins: int | None = None) -> Path:
     """Collect (or read `source`), filter and balance, write <out> (default: carl.cached_dataset_path) and
     return its path."""
     task = carl.get_task(task_name)
@@ -513,6 +517,12 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
     return out
 
 
+def grid_defaults(axis: str) -> str:
+    """`axis`'s default for --help: CollectConfig's, then the tasks that set their own."""
+    own = [f"{task} {settings[axis]}" for task, settings in TASK_BUILD_SETTINGS.items() if axis in settings]
+    return ", ".join([str(CollectConfig.__dataclass_fields__[axis].default), *own])
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = carl.OneLineErrorParser(
         prog="collect.py",
@@ -533,10 +543,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--reward-range", choices=["all", "dsrl"], default="all",
                    help="episodes kept by reward: all (default), or dsrl: only those inside DSRL's [R_min, R_max] "
                         "of the task, as DSRL's own files are (drops the early, near-random episodes below R_min)")
-    p.add_argument("--cost-bins", type=int, default=20,
-                   help="cost axis of the balancing grid, over [0, the task's cost max] (default: 20)")
-    p.add_argument("--reward-bins", type=int, default=20,
-                   help="reward axis of the balancing grid, over the episodes' reward range (default: 20)")
+    p.add_argument("--cost-bins", type=int,
+                   help=f"cost axis of the balancing grid, over [0, the task's cost max] (default: "
+                        f"{grid_defaults('cost_bins')})")
+    p.add_argument("--reward-bins", type=int,
+                   help=f"reward axis of the balancing grid, over the episodes' reward range (default: "
+                        f"{grid_defaults('reward_bins')})")
     p.add_argument("--source", type=Path, metavar="FILE",
                    help="filter and balance the episodes of this DSRL-layout file instead of collecting new ones")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -553,7 +565,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--workers must be >= 1")
     if args.episodes is not None and args.episodes < 0:
         p.error("--episodes must be >= 0")
-    if args.cost_bins < 1 or args.reward_bins < 1:
+    if any(bins is not None and bins < 1 for bins in (args.cost_bins, args.reward_bins)):
         p.error("--cost-bins and --reward-bins must be >= 1")
     if args.source and not args.source.is_file():
         p.error(f"--source {args.source}: no such file")

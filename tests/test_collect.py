@@ -200,17 +200,20 @@ def test_grid_options_set_the_balancing_grid(tmp_path):
         assert summary["grid"] == ([1, 1] if bins else [20, 20])
 
 
-def test_task_learner_settings_reach_the_learner():
-    """SwimmerVelocity's PPO discount and cost-limit sweep come from TASK_LEARNER_SETTINGS; other tasks keep
-    CollectConfig's defaults; options given to a build still win."""
-    settings = set().union(*map(set, collect.TASK_LEARNER_SETTINGS.values()))
+def test_task_build_settings_reach_the_build():
+    """SwimmerVelocity's PPO discount and cost-limit sweep and AntVelocity's grid come from TASK_BUILD_SETTINGS;
+    other tasks keep CollectConfig's defaults; options given to a build still win, and None means not given."""
+    settings = set().union(*map(set, collect.TASK_BUILD_SETTINGS.values()))
     assert settings <= set(collect.CollectConfig.__annotations__)
-    assert set(collect.TASK_LEARNER_SETTINGS) <= set(carl.TASKS)
+    assert set(collect.TASK_BUILD_SETTINGS) <= set(carl.TASKS)
     swimmer = collect.task_config("SwimmerVelocity", seed=3)
     assert swimmer.ppo_gamma == 0.9999 and swimmer.seed == 3
     assert collect.learner_limits(swimmer, SWIMMER, 0) == (SWIMMER.cost_max, 0.0)
     assert collect.task_config("CarRun").ppo_gamma == 0.99
     assert collect.task_config("SwimmerVelocity", ppo_gamma=0.9).ppo_gamma == 0.9
+    assert collect.task_config("AntVelocity", cost_bins=None).cost_bins == 10
+    assert collect.task_config("AntVelocity", cost_bins=30).cost_bins == 30
+    assert collect.task_config("CarRun", cost_bins=None, reward_bins=None).cost_bins == 20
 
 
 @pytest.mark.parametrize("argv, message", [
