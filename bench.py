@@ -12,9 +12,10 @@
 
 A sweep runs every (task, method, seed, cost limit) in its own directory under --out, each as a Ray task of
 1 CPU (one torch thread) on a local Ray instance or, with --ray, on a cluster; finished runs are skipped and
-interrupted ones resumed, so rerunning a sweep continues it. Results: results.csv (a row per run), table.md (laid out like the paper's Table 1, and with
-IQL runs (--methods IQL CARL-IQL) Table 2's comparison of the two backbones), safety.md (each method safe or not, task by task,
-beside the data's reward range and safe share), and PNGs.
+interrupted ones resumed, so rerunning a sweep continues it. Results: results.csv (a row per run), table.md
+(laid out like the paper's Table 1, and with IQL runs (--methods IQL CARL-IQL) Table 2's comparison of the two
+backbones), safety.md (each method safe or not, task by task, beside the data's reward range and safe share),
+and PNGs.
 """
 from __future__ import annotations
 
@@ -133,8 +134,8 @@ def describe_data(path: Path) -> str:
     if "filter" in attrs:
         return f"the episodes with {attrs['filter']} of the file {describe_data(Path(attrs['source']))}"
     if attrs.get("reward_range") == "dsrl":
-        origin = (f"{attrs['source']} (sha256 {attrs['source_sha256'][:12]})" if "source" in attrs
-                  else f"a build of collect.py (seed {attrs.get('seed', '?')}, {attrs.get('env_steps', '?')} env steps)")
+        origin = (f"{attrs['source']} (sha256 {attrs['source_sha256'][:12]})" if "source" in attrs else
+                  f"a build of collect.py (seed {attrs.get('seed', '?')}, {attrs.get('env_steps', '?')} env steps)")
         return f"the episodes inside DSRL's reward range of {origin}"
     if "env_steps" in attrs or "collector" in attrs:
         return f"built here by collect.py (seed {attrs.get('seed', '?')}, {attrs.get('env_steps', '?')} env steps)"
@@ -964,9 +965,11 @@ def dry_run_plan(specs: list[RunSpec], jobs: list, steps: int | None) -> str:
 def parse_args(argv=None) -> argparse.Namespace:
     p = carl.OneLineErrorParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=list(PRESETS), default="cpu", help="budget of every run (default: cpu)")
-    p.add_argument("--tasks", nargs="+", default=["CarRun"], help=f"tasks (default CarRun; any of {', '.join(carl.TASKS)})")
+    p.add_argument("--tasks", nargs="+", default=["CarRun"],
+                   help=f"tasks (default CarRun; any of {', '.join(carl.TASKS)})")
+    others = [method for method in METHODS if method not in DEFAULT_METHODS]
     p.add_argument("--methods", nargs="+", default=DEFAULT_METHODS,
-                   help=f"methods (default: {', '.join(DEFAULT_METHODS)}; also {', '.join(set(METHODS) - set(DEFAULT_METHODS))})")
+                   help=f"methods (default: {', '.join(DEFAULT_METHODS)}; also {', '.join(others)})")
     p.add_argument("--seeds", nargs="+", type=int, help="seeds (default: the preset's, 10 20 30)")
     p.add_argument("--cost-limits", nargs="*", type=float, default=EXTRA_COST_LIMITS,
                    help="extra cost limits CARL is also run at (Table 4); default 10 20 40")
@@ -976,8 +979,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, help="sweep directory (default: bench_runs/<preset>)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="parallel runs on the local Ray instance (default: cores); ignored with --ray")
-    p.add_argument("--ray", metavar="ADDRESS", help="join a running Ray cluster (auto: the one this machine belongs to; "
-                                                    "default: start a local Ray instance)")
+    p.add_argument("--ray", metavar="ADDRESS",
+                   help="join a running Ray cluster (auto: the one this machine belongs to; "
+                        "default: start a local Ray instance)")
     p.add_argument("--gpus-per-run", type=float, default=0.0, help="GPU share each run asks Ray for (default: 0)")
     p.add_argument("--report", action="store_true", help="only rebuild results.csv, table.md, safety.md and plots")
     p.add_argument("--merge", type=Path, nargs="+", default=[], metavar="CSV",

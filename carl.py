@@ -1090,7 +1090,8 @@ def train(run: Run, out: Path) -> dict:
             evaluation = None
             if due(cfg.eval_every) and run.step < total:
                 evaluation = run.evaluate(seed=cfg.seed + run.step)
-                bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}", cost=f"{evaluation['norm_cost_mean']:.2f}")
+                bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}",
+                                cost=f"{evaluation['norm_cost_mean']:.2f}")
             if (due(cfg.log_every) or evaluation is not None) and run.step < total:
                 row = log.write(run.step, time.time() - start, evaluation)
                 warn_if_cost_critic_diverged(run, row, lambda text: bar.write(text, file=sys.stderr))
