@@ -47,7 +47,7 @@ DEFAULT_ENV_STEPS = {
     "AntCircle": 2_000_000,
     # Safety-Gymnasium, sized for <= 60 min on 2 cores (navigation) and <= 30 min (Velocity). Measured builds here
     # (docs/datasets.md): PointCircle1 10, CarCircle1 13, PointGoal1 20, CarGoal1 27, HalfCheetahVelocity 12,
-    # AntVelocity 18, SwimmerVelocity 14 min; the Circle2 and Goal2 budgets are not measured.
+    # AntVelocity 20, SwimmerVelocity 14 min; the Circle2 and Goal2 budgets are not measured.
     "CarCircle1": 2_000_000,
     "CarCircle2": 2_000_000,
     "PointCircle1": 2_000_000,
