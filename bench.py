@@ -537,10 +537,15 @@ def plot_all(root: Path, rows: list[dict]) -> None:
         plot_episodes(root, task, [r for r in rows if r["task"] == task], plt)
 
 
+def optional_cell(row: dict, key: str, spec: str) -> str:
+    return format(float(row[key]), spec) if row.get(key) else ""
+
+
 def fqe_check_table(root: Path, task: str, cost_limit: float, every: int = 20_000) -> str:
     """The numbers behind plot_fqe_check, for the README: per run, at every `every` updates and the last
     evaluation, the batch's mean Q_c, the shares above the bound and relabeled, the scores, the Monte-Carlo check,
-    and the backbone's mean Q and TD3-BC's lambda (blank in runs logged before bc_lambda was)."""
+    and the backbone's mean Q and TD3-BC's lambda. Those two are blank where no backbone step was logged (a
+    HardFilter window whose every batch was all predicted unsafe) and in runs logged before bc_lambda was."""
     lines = ["| run | updates | mean Q_c | > bound | relabeled | reward | cost | MC: Q_c(s, π(s)) vs collected "
              "| mean Q | λ |", "|---|---|---|---|---|---|---|---|---|---|"]
     for progress in sorted(root.glob(f"{task}/*/kappa{cost_limit:g}/seed*/progress.csv")):
@@ -550,12 +555,11 @@ def fqe_check_table(root: Path, task: str, cost_limit: float, every: int = 20_00
             continue
         run = f"{progress.parents[2].name} {progress.parent.name}"
         for r in [r for r in evals if int(r["step"]) % every == 0 or r is evals[-1]]:
-            bc_lambda = f"{float(r['bc_lambda']):.3g}" if r.get("bc_lambda") else ""
             lines.append(f"| {run} | {int(r['step']) // 1000}k | {float(r['cost_q']):.1f} | "
                          f"{float(r['cost_q_above_bound']):.0%} | {float(r['relabeled']):.0%} | "
                          f"{float(r['norm_reward_mean']):.2f} | {float(r['norm_cost_mean']):.2f} | "
                          f"{float(r['mc_cost_q']):.1f} vs {float(r['mc_cost_return']):.1f} | "
-                         f"{float(r['q']):.0f} | {bc_lambda} |")
+                         f"{optional_cell(r, 'q', '.0f')} | {optional_cell(r, 'bc_lambda', '.3g')} |")
     return "\n".join(lines) + "\n" if len(lines) > 2 else ""
 
 

@@ -37,6 +37,22 @@ def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
     assert "4 already finished, 0 to run" in capsys.readouterr().err
 
 
+def test_fqe_check_table_leaves_a_window_without_backbone_steps_blank(tmp_path):
+    """A HardFilter window whose every batch was predicted unsafe logs no backbone loss (q, bc_lambda empty)."""
+    run = tmp_path / "BallRun" / "HardFilter" / "kappa5" / "seed30"
+    run.mkdir(parents=True)
+    fields = ["step", "q", "cost_q", "cost_q_above_bound", "relabeled", "norm_reward_mean", "norm_cost_mean",
+              "mc_cost_q", "mc_cost_return", "bc_lambda"]
+    with (run / "progress.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fields)
+        writer.writeheader()
+        writer.writerow(dict(zip(fields, [7500, "", 23.5, 0.0, 1.0, 0.60, 17.2, 30.3, 36.2, ""])))
+        writer.writerow(dict(zip(fields, [15000, 68.7, 18.5, 0.0, 0.9, 0.2, 0.0, 20.0, 0.0, 0.0125])))
+    rows = bench.fqe_check_table(tmp_path, "BallRun", 5.0, every=7500).splitlines()[2:]
+    assert rows == ["| HardFilter seed30 | 7k | 23.5 | 0% | 100% | 0.60 | 17.20 | 30.3 vs 36.2 |  |  |",
+                    "| HardFilter seed30 | 15k | 18.5 | 0% | 90% | 0.20 | 0.00 | 20.0 vs 0.0 | 69 | 0.0125 |"]
+
+
 def row(method, reward, cost, seed=10):
     return {"task": "CarRun", "method": method, "cost_limit": 5.0, "seed": seed, "norm_reward": reward,
             "norm_cost": cost, "data_source": "test"}
