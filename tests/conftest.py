@@ -1,5 +1,6 @@
 """Shared test settings: hypothesis runs derandomized with bounded examples so CI is repeatable."""
 import os
+import signal
 from pathlib import Path
 
 import h5py
@@ -31,3 +32,10 @@ def write_dataset(path: Path, n: int = 600, seed: int = 0, task: carl.Task = car
             if value is not None:
                 f[key] = value
     return path
+
+
+def sigint_as_in(shell: str):
+    """A Popen preexec_fn giving the child SIGINT's disposition in an interactive shell (Ctrl-C reaches it) or as
+    a background job (`cmd &` starts it with SIGINT ignored), whatever the test runner itself inherited."""
+    disposition = signal.SIG_DFL if shell == "interactive" else signal.SIG_IGN
+    return lambda: signal.signal(signal.SIGINT, disposition)

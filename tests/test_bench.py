@@ -8,7 +8,7 @@ import baselines
 import bench
 import carl
 import collect
-from conftest import write_dataset
+from conftest import sigint_as_in, write_dataset
 
 
 def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
@@ -169,9 +169,9 @@ def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, signu
     out = tmp_path / "sweep"
     sweep = [sys.executable, str(bench.ROOT / "bench.py"), "--preset", "smoke", "--methods", "CARL", "TD3-BC",
              "--cost-limits", "--dataset", f"CarRun={dataset}", "--out", str(out), "--workers", "2"]
-    as_background_job = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if signum == "SIGTERM" else None
+    shell = "background" if signum == "SIGTERM" else "interactive"
     proc = subprocess.Popen([*sweep, "--steps", "20000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=as_background_job)
+                            preexec_fn=sigint_as_in(shell))
     checkpoints = [out / "CarRun" / method / "kappa5" / "seed10" / "checkpoint.pt" for method in ("CARL", "TD3-BC")]
     deadline = time.time() + 240
     while not all(path.exists() for path in checkpoints) and time.time() < deadline:

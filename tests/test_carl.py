@@ -17,7 +17,7 @@ from hypothesis.extra.numpy import arrays
 
 import baselines
 import carl
-from conftest import write_dataset
+from conftest import sigint_as_in, write_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 CAR_RUN = carl.TASKS["CarRun"]
@@ -381,7 +381,8 @@ def test_ctrl_c_and_sigterm_write_a_checkpoint(dataset, tmp_path, signum, code):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, str(ROOT / "carl.py"), "--dataset", str(dataset), "--steps", "100000",
                              "--eval-every", "100000", *SMALL, "--out", str(out)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=sigint_as_in("interactive"))
     deadline = time.time() + 120
     while not ((out / "progress.csv").exists() and len(read_progress(out)) >= 2) and time.time() < deadline:
         time.sleep(0.2)
