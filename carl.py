@@ -969,7 +969,7 @@ class Run:
     generator: torch.Generator
     step: int = 0
     train_time: float = 0.0  # seconds spent in train() so far, across resumes
-    warned: bool = False  # the cost-critic warning was shown
+    warnings_shown: set[str] = field(default_factory=set)  # each training warning is shown once
 
     def checkpoint(self) -> dict:
         return {"config": dataclasses.asdict(self.cfg), "step": self.step, "train_time": self.train_time,
@@ -1046,12 +1046,23 @@ class MetricLog:
 def warn_if_cost_critic_diverged(run: Run, row: dict, write: Callable[[str], None]) -> None:
     """Say once when the mean Q_c passes c_max / (1 - gamma), a value no policy can have."""
     cost_critic = getattr(run.learner, "cost_critic", None)
-    if cost_critic is None or run.warned or row.get("cost_q", 0.0) <= cost_critic.bound:
+    if cost_critic is None or "diverged" in run.warnings_shown or row.get("cost_q", 0.0) <= cost_critic.bound:
         return
-    run.warned = True
+    run.warnings_shown.add("diverged")
     write(f"warning: at step {row['step']} the batch's mean Q_c is {row['cost_q']:.1f}, above c_max/(1-gamma) = "
           f"{cost_critic.bound:.1f}, which no policy can reach: the cost critic no longer evaluates the policy "
           f"(progress.csv: cost_q, cost_q_above_bound)")
+
+
+def warn_if_hard_filter_stalled(run: Run, row: dict, write: Callable[[str], None]) -> None:
+    """Say once when the hard filter (Table 6) dropped every row since the last log row. The backbone then takes
+    no step, and a policy the cost critic calls unsafe everywhere stays as it is: a fixed point (docs/results.md)."""
+    if not run.cfg.hard_filter or "stalled" in run.warnings_shown or row.get("relabeled", 0.0) < 1.0:
+        return
+    run.warnings_shown.add("stalled")
+    write(f"warning: at step {row['step']} the hard filter has dropped every row of every batch since the last "
+          f"log row (Q_c > {run.learner.threshold:.2f} everywhere): the policy is not learning "
+          f"(progress.csv: relabeled = 1)")
 
 
 class Terminated(Exception):
@@ -1094,7 +1105,8 @@ def train(run: Run, out: Path) -> dict:
                                 cost=f"{evaluation['norm_cost_mean']:.2f}")
             if (due(cfg.log_every) or evaluation is not None) and run.step < total:
                 row = log.write(run.step, time.time() - start, evaluation)
-                warn_if_cost_critic_diverged(run, row, lambda text: bar.write(text, file=sys.stderr))
+                for warn in (warn_if_cost_critic_diverged, warn_if_hard_filter_stalled):
+                    warn(run, row, lambda text: bar.write(text, file=sys.stderr))
             if due(cfg.checkpoint_every):
                 save()
     except (KeyboardInterrupt, Terminated) as stop:

@@ -288,6 +288,21 @@ def test_divergence_warning_is_shown_once():
     assert len(shown) == 1 and "above c_max/(1-gamma) = 100.0" in shown[0]
 
 
+def test_hard_filter_stall_warning_is_shown_once_and_only_for_the_hard_filter():
+    class Stub:
+        threshold = 5.0
+
+    shown = []
+    plain = carl.Run(carl.Config(), CAR_RUN, torch.device("cpu"), None, Stub(), None)
+    carl.warn_if_hard_filter_stalled(plain, {"step": 1, "relabeled": 1.0}, shown.append)  # relabeling still learns
+    run = carl.Run(carl.Config(hard_filter=True), CAR_RUN, torch.device("cpu"), None, Stub(), None)
+    carl.warn_if_hard_filter_stalled(run, {"step": 2, "relabeled": 0.99}, shown.append)
+    assert shown == []
+    carl.warn_if_hard_filter_stalled(run, {"step": 3, "relabeled": 1.0}, shown.append)
+    carl.warn_if_hard_filter_stalled(run, {"step": 4, "relabeled": 1.0}, shown.append)
+    assert len(shown) == 1 and "at step 3" in shown[0] and "Q_c > 5.00" in shown[0]
+
+
 # ---------------------------------------------------------------------------------------------- end to end
 def test_end_to_end_on_real_car_run(dataset, tmp_path):
     out = tmp_path / "run"
