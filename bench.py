@@ -153,8 +153,7 @@ def task_data_summaries(rows: list[dict]) -> dict[str, dict | None]:
     data_summary gives them; None where no such row has them (its file was not on the machine that ran it)."""
     summaries = {}
     for task in sorted({r["task"] for r in rows}):
-        whole = [r for r in rows if r["task"] == task and METHODS.get(r["method"], (None, None, ""))[2] == "all"
-                 and r.get("data_episodes") not in (None, "")]
+        whole = [r for r in rows if r["task"] == task and on_whole_data(r) and r.get("data_episodes") not in (None, "")]
         info = carl.TASKS[task]
         summaries[task] = None if not whole else {
             **{name: cast(whole[0][f"data_{name}"]) for name, cast in DATA_FIELDS.items()},
@@ -313,20 +312,32 @@ def read_results(path: Path) -> list[dict]:
     return rows
 
 
-def merge_results(local: list[dict], others: list[dict]) -> list[dict]:
-    """`local` plus the rows of `others` that keep one dataset per task: a task this sweep has not run, or the
-    same file (dataset_sha256) as its runs here (else the first file `others` has for it); a (task, method,
-    cost limit, seed) run here wins."""
-    local_data = {r["task"]: r["dataset_sha256"] for r in local}
+def on_whole_data(row: dict) -> bool:
+    """Whether the run trained on its task's file itself, not on a filtered copy (CARL-unsafe-data)."""
+    return METHODS.get(row["method"], (None, None, "all"))[2] == "all"
+
+
+def merge_results(local: list[dict], others: list[list[dict]]) -> list[dict]:
+    """`local` plus the rows of the `others` files that keep one dataset per task: a task this sweep has not run,
+    or the same file (dataset_sha256) as its runs here (else the first file `others` has for it); a (task,
+    method, cost limit, seed) run here wins. A run on a filtered copy of a task's file has its own sha256, so it
+    comes along when its own results file ran the task on that task's chosen file."""
+    task_file = {r["task"]: r["dataset_sha256"] for r in local if on_whole_data(r)}
     have = {(r["task"], r["method"], r["cost_limit"], r["seed"]) for r in local}
     merged = list(local)
-    for row in others:
-        key = (row["task"], row["method"], row["cost_limit"], row["seed"])
-        same_data = local_data.get(row["task"], row["dataset_sha256"]) == row["dataset_sha256"]
-        if same_data and key not in have:
-            merged.append(row)
-            have.add(key)
-            local_data.setdefault(row["task"], row["dataset_sha256"])
+    for rows in others:
+        file_there = {}
+        for row in rows:
+            if on_whole_data(row):
+                file_there.setdefault(row["task"], row["dataset_sha256"])
+                task_file.setdefault(row["task"], row["dataset_sha256"])
+        for row in rows:
+            key = (row["task"], row["method"], row["cost_limit"], row["seed"])
+            same_data = (row["dataset_sha256"] == task_file.get(row["task"]) if on_whole_data(row)
+                         else file_there.get(row["task"]) == task_file.get(row["task"]))
+            if same_data and key not in have:
+                merged.append(row)
+                have.add(key)
     return merged
 
 
@@ -479,7 +490,7 @@ def write_results(root: Path, preset_note: str, merge: list[Path] = ()) -> list[
     """results.csv, table.md, safety.md and the plots of the runs under `root`; the tables and results.csv also
     hold the rows of the `merge` files that merge_results keeps (plots only the runs here)."""
     local = collect_results(root)
-    rows = merge_results(local, [row for path in merge for row in read_results(path)])
+    rows = merge_results(local, [read_results(path) for path in merge])
     with (root / "results.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, RESULT_FIELDS)
         writer.writeheader()

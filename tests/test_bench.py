@@ -215,7 +215,8 @@ def test_safety_table_answers_task_by_task(tmp_path):
 
 def test_report_merges_other_machines_results_one_dataset_per_task(tmp_path, capsys):
     """--merge adds another machine's rows for tasks not run here, or run on the same file (sha256); a run here
-    wins, and a row on a different file of a task run here is left out. The safety table's data columns come
+    wins, and a row on a different file of a task run here is left out; a run on a filtered copy (CARL-unsafe-data)
+    comes along when its results file used the task's chosen file. The safety table's data columns come
     from the rows themselves, so they survive the move."""
     def result(task, method, sha, seed=10, **data):
         return {**row(method, 0.5, 0.4, seed), "task": task, "cost_limit": carl.TASKS[task].cost_limit,
@@ -234,11 +235,17 @@ def test_report_merges_other_machines_results_one_dataset_per_task(tmp_path, cap
     read = bench.read_results(other_csv)
     assert read[3]["seed"] == 10 and read[3]["norm_cost"] == 0.4 and read[3]["safe"] is True
 
-    merged = bench.merge_results(local, read)
+    merged = bench.merge_results(local, [read])
     assert [(r["task"], r["method"], r["norm_reward"]) for r in merged] == [
         ("CarRun", "CARL", 0.5), ("CarRun", "TD3-BC", 0.5), ("BallRun", "CARL", 0.5)]
     summaries = bench.task_data_summaries(merged)
     assert summaries["CarRun"] is None and summaries["BallRun"]["episodes"] == 940
+    # CARL-unsafe-data trains on a filtered copy (its own sha256): it follows the task file of its results file
+    same_source = [result("CarRun", "TD3-BC", "aaa", seed=20), result("CarRun", "CARL-unsafe-data", "ddd")]
+    other_source = [result("CarRun", "CARL", "bbb", seed=30), result("CarRun", "CARL-unsafe-data", "eee", seed=20)]
+    merged = bench.merge_results(local, [other_source, same_source])
+    assert [(r["method"], r["seed"], r["dataset_sha256"]) for r in merged] == [
+        ("CARL", 10, "aaa"), ("TD3-BC", 20, "aaa"), ("CARL-unsafe-data", 10, "ddd")]
 
     out = tmp_path / "runs"
     out.mkdir()
