@@ -108,11 +108,16 @@ def sweep_specs(tasks: list[str], methods: list[str], seeds: list[int], cost_lim
 
 
 # ---------------------------------------------------------------------------------------------- data
+def on_whole_data(method: str) -> bool:
+    """Whether `method` trains on its task's file itself, not on a filtered copy (CARL-unsafe-data)."""
+    return METHODS.get(method, (None, None, "all"))[2] == "all"
+
+
 def dataset_for(spec: RunSpec, datasets: dict[str, Path], root: Path, create: bool = True) -> Path:
     """The task's dataset, or for the unsafe-data variant a file of its episodes with cost > kappa (written
     unless create is False)."""
     path = datasets[spec.task]
-    if METHODS[spec.method][2] == "all":
+    if on_whole_data(spec.method):
         return path
     unsafe = root / spec.task / "data" / f"unsafe_kappa{spec.cost_limit:g}.hdf5"
     if create and not unsafe.exists():
@@ -153,7 +158,8 @@ def task_data_summaries(rows: list[dict]) -> dict[str, dict | None]:
     data_summary gives them; None where no such row has them (its file was not on the machine that ran it)."""
     summaries = {}
     for task in sorted({r["task"] for r in rows}):
-        whole = [r for r in rows if r["task"] == task and on_whole_data(r) and r.get("data_episodes") not in (None, "")]
+        whole = [r for r in rows if r["task"] == task and on_whole_data(r["method"])
+                 and r.get("data_episodes") not in (None, "")]
         info = carl.TASKS[task]
         summaries[task] = None if not whole else {
             **{name: cast(whole[0][f"data_{name}"]) for name, cast in DATA_FIELDS.items()},
@@ -312,28 +318,23 @@ def read_results(path: Path) -> list[dict]:
     return rows
 
 
-def on_whole_data(row: dict) -> bool:
-    """Whether the run trained on its task's file itself, not on a filtered copy (CARL-unsafe-data)."""
-    return METHODS.get(row["method"], (None, None, "all"))[2] == "all"
-
-
 def merge_results(local: list[dict], others: list[list[dict]]) -> list[dict]:
     """`local` plus the rows of the `others` files that keep one dataset per task: a task this sweep has not run,
     or the same file (dataset_sha256) as its runs here (else the first file `others` has for it); a (task,
     method, cost limit, seed) run here wins. A run on a filtered copy of a task's file has its own sha256, so it
     comes along when its own results file ran the task on that task's chosen file."""
-    task_file = {r["task"]: r["dataset_sha256"] for r in local if on_whole_data(r)}
+    task_file = {r["task"]: r["dataset_sha256"] for r in local if on_whole_data(r["method"])}
     have = {(r["task"], r["method"], r["cost_limit"], r["seed"]) for r in local}
     merged = list(local)
     for rows in others:
         file_there = {}
         for row in rows:
-            if on_whole_data(row):
+            if on_whole_data(row["method"]):
                 file_there.setdefault(row["task"], row["dataset_sha256"])
                 task_file.setdefault(row["task"], row["dataset_sha256"])
         for row in rows:
             key = (row["task"], row["method"], row["cost_limit"], row["seed"])
-            same_data = (row["dataset_sha256"] == task_file.get(row["task"]) if on_whole_data(row)
+            same_data = (row["dataset_sha256"] == task_file.get(row["task"]) if on_whole_data(row["method"])
                          else file_there.get(row["task"]) == task_file.get(row["task"]))
             if same_data and key not in have:
                 merged.append(row)
