@@ -505,7 +505,9 @@ def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: P
     (root / "table.md").write_text(results_table(rows, preset_note))
     (root / "safety.md").write_text(safety_table(rows, task_data_summaries(rows)))
     if short is not None:
-        (root / "budget.md").write_text(budget_table(rows, read_results(short)))
+        unsafe_evals = {(task, method): unsafe_evaluations(root, task, method)
+                        for task in world.TASKS for method in ("CARL", "BC-Safe")}
+        (root / "budget.md").write_text(budget_table(rows, read_results(short), unsafe_evals))
     plot_all(root, local)
     plot_cost_over_training(root)
     return rows
@@ -566,15 +568,17 @@ def cell(runs: list[dict]) -> str:
     return f"{'†' if cost > 1 else '✓'} {reward:.2f} / {cost:.2f} ({len(runs)} seed{'s' * (len(runs) > 1)})"
 
 
-def budget_table(rows: list[dict], short_rows: list[dict]) -> str:
+def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tuple, str] | None = None) -> str:
     """Issue 25's table in the paper's Table 1 layout: per task, CARL at this sweep's budget beside its verdict
     at the short budget of `short_rows` (did the budget change it? on the same dataset file, by sha256?), and
-    BC-Safe and TD3-BC-Lag at this budget.
+    BC-Safe and TD3-BC-Lag at this budget; for CARL and BC-Safe, `unsafe_evals[task, method]` says how many of
+    their evaluations during training were unsafe (unsafe_evaluations).
     Cells: normalized reward / normalized cost at the task's kappa, mean over seeds; † unsafe (cost > 1)."""
-    rows, short_rows = at_default_kappa(rows), at_default_kappa(short_rows)
+    rows, short_rows, unsafe_evals = at_default_kappa(rows), at_default_kappa(short_rows), unsafe_evals or {}
     runs = lambda source, task, method: [r for r in source if r["task"] == task and r["method"] == method]  # noqa
-    lines = ["| task | updates x batch | CARL | CARL, short budget | verdict changed | same data file | BC-Safe | "
-             "TD3-BC-Lag |", "|---|---|---|---|---|---|---|---|"]
+    lines = ["| task | updates x batch | CARL | CARL: evaluations unsafe | CARL, short budget | verdict changed | "
+             "same data file | BC-Safe | BC-Safe: evaluations unsafe | TD3-BC-Lag |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for task in [name for name in world.TASKS if any(r["task"] == name for r in rows)]:
         long_carl, short_carl = runs(rows, task, "CARL"), runs(short_rows, task, "CARL")
         budget = ", ".join(sorted({f"{r['steps'] // 1000}k x {r['batch_size']}" for r in rows if r["task"] == task}))
@@ -584,9 +588,28 @@ def budget_table(rows: list[dict], short_rows: list[dict]) -> str:
             changed = "no" if verdicts[0] == verdicts[1] else ("unsafe -> safe" if verdicts[1] else "safe -> unsafe")
         files = [{r["dataset_sha256"] for r in group} for group in (long_carl, short_carl)]
         same = "" if not (long_carl and short_carl) else ("yes" if files[0] == files[1] else "no")
-        lines.append(f"| {task} | {budget} | {cell(long_carl)} | {cell(short_carl)} | {changed} | {same} | "
-                     f"{cell(runs(rows, task, 'BC-Safe'))} | {cell(runs(rows, task, 'TD3-BC-Lag'))} |")
+        lines.append(f"| {task} | {budget} | {cell(long_carl)} | {unsafe_evals.get((task, 'CARL'), '')} | "
+                     f"{cell(short_carl)} | {changed} | {same} | {cell(runs(rows, task, 'BC-Safe'))} | "
+                     f"{unsafe_evals.get((task, 'BC-Safe'), '')} | {cell(runs(rows, task, 'TD3-BC-Lag'))} |")
     return "\n".join(lines) + "\n"
+
+
+def finished_runs(root: Path, task: str, method: str) -> list[Path]:
+    """The run directories of `method`'s finished seeds on `task` at the task's kappa."""
+    kappa = world.TASKS[task].cost_limit
+    return sorted(p.parent for p in root.glob(f"{task}/{method}/kappa{kappa:g}/seed*/eval.json"))
+
+
+def unsafe_evaluations(root: Path, task: str, method: str) -> str:
+    """How many of `method`'s evaluations during training on `task` (all its finished seeds) were unsafe, and the
+    last update at which one was: whether the final verdict had settled. Blank without finished runs."""
+    run_dirs = finished_runs(root, task, method)
+    if not run_dirs:
+        return ""
+    steps, _, cost = learning_curves(run_dirs)
+    unsafe = cost > 1  # (seeds, evaluations)
+    last = f", last at {int(steps[unsafe.any(axis=0)].max()) // 1000}k" if unsafe.any() else ""
+    return f"{int(unsafe.sum())} of {cost.size}{last}"
 
 
 def plot_cost_over_training(root: Path, method: str = "CARL", short_budget: int = 15_000) -> Path | None:
@@ -597,8 +620,7 @@ def plot_cost_over_training(root: Path, method: str = "CARL", short_budget: int 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    finished = {task: sorted(p.parent for p in root.glob(f"{task}/{method}/kappa{info.cost_limit:g}/seed*/eval.json"))
-                for task, info in world.TASKS.items()}
+    finished = {task: finished_runs(root, task, method) for task in world.TASKS}
     finished = {task: run_dirs for task, run_dirs in finished.items() if run_dirs}
     path = root / f"cost_over_training_{method}.png"
     if not finished:

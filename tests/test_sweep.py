@@ -52,12 +52,29 @@ def test_budget_table_sets_the_long_verdict_beside_the_short_one():
     paper = {"steps": 200_000, "batch_size": 512, "dataset_sha256": "aaa"}
     long_rows = [row("CARL", 0.6, 0.5) | paper, row("BC-Safe", 0.4, 0.1) | paper]
     short_rows = [row("CARL", 0.7, 1.6) | {"steps": 15_000, "batch_size": 256, "dataset_sha256": "aaa"}]
-    line = sweep.budget_table(long_rows, short_rows).splitlines()[2]
-    assert line == ("| CarRun | 200k x 512 | ✓ 0.60 / 0.50 (1 seed) | † 0.70 / 1.60 (1 seed) | unsafe -> safe | yes | "
-                    "✓ 0.40 / 0.10 (1 seed) |  |")
+    unsafe_evals = {("CarRun", "CARL"): "1 of 20, last at 30k"}
+    line = sweep.budget_table(long_rows, short_rows, unsafe_evals).splitlines()[2]
+    assert line == ("| CarRun | 200k x 512 | ✓ 0.60 / 0.50 (1 seed) | 1 of 20, last at 30k | † 0.70 / 1.60 (1 seed) | "
+                    "unsafe -> safe | yes | ✓ 0.40 / 0.10 (1 seed) |  |  |")
     short_rows[0]["dataset_sha256"] = "bbb"
     assert "| unsafe -> safe | no |" in sweep.budget_table(long_rows, short_rows)
 
+
+
+def test_unsafe_evaluations_counts_every_seeds_unsafe_evaluations_and_the_last_one(tmp_path):
+    for seed, costs in ((10, [3.0, 0.0, 0.5, 0.0]), (20, [0.0, 1.5, 0.0, 1.0])):  # 1.0 is safe (cost <= kappa)
+        run = tmp_path / "CarRun" / "CARL" / "kappa5" / f"seed{seed}"
+        run.mkdir(parents=True)
+        (run / "eval.json").write_text("{}")
+        with (run / "progress.csv").open("w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(["step", "norm_reward_mean", "norm_cost_mean"])
+            writer.writerow([5000, "", ""])  # a log row between evaluations
+            writer.writerows([10_000 * (i + 1), 0.5, cost] for i, cost in enumerate(costs))
+    assert sweep.unsafe_evaluations(tmp_path, "CarRun", "CARL") == "2 of 8, last at 20k"
+    assert sweep.unsafe_evaluations(tmp_path, "CarRun", "BC-Safe") == ""
+    (tmp_path / "CarRun" / "CARL" / "kappa5" / "seed10" / "eval.json").unlink()  # an unfinished run does not count
+    assert sweep.unsafe_evaluations(tmp_path, "CarRun", "CARL") == "1 of 4, last at 20k"
 
 def test_fqe_check_table_leaves_a_window_without_backbone_steps_blank(tmp_path):
     """A HardFilter window whose every batch was predicted unsafe logs no backbone loss (q, bc_lambda empty)."""
