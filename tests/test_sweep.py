@@ -60,7 +60,6 @@ def test_budget_table_sets_the_long_verdict_beside_the_short_one():
     assert "| unsafe -> safe | no |" in sweep.budget_table(long_rows, short_rows)
 
 
-
 def test_unsafe_evaluations_counts_every_seeds_unsafe_evaluations_and_the_last_one(tmp_path):
     for seed, costs in ((10, [3.0, 0.0, 0.5, 0.0]), (20, [0.0, 1.5, 0.0, 1.0])):  # 1.0 is safe (cost <= kappa)
         run = tmp_path / "CarRun" / "CARL" / "kappa5" / f"seed{seed}"
@@ -75,6 +74,7 @@ def test_unsafe_evaluations_counts_every_seeds_unsafe_evaluations_and_the_last_o
     assert sweep.unsafe_evaluations(tmp_path, "CarRun", "BC-Safe") == ""
     (tmp_path / "CarRun" / "CARL" / "kappa5" / "seed10" / "eval.json").unlink()  # an unfinished run does not count
     assert sweep.unsafe_evaluations(tmp_path, "CarRun", "CARL") == "1 of 4, last at 20k"
+
 
 def test_fqe_check_table_leaves_a_window_without_backbone_steps_blank(tmp_path):
     """A HardFilter window whose every batch was predicted unsafe logs no backbone loss (q, bc_lambda empty)."""
