@@ -535,7 +535,7 @@ def plot_all(root: Path, rows: list[dict]) -> None:
         cost_limit = world.TASKS[task].cost_limit
         fig, (ax_reward, ax_cost) = plt.subplots(1, 2, figsize=(11, 4))
         for method in METHODS:
-            dirs = [p.parent for p in root.glob(f"{task}/{method}/kappa{cost_limit:g}/seed*/eval.json")]
+            dirs = finished_runs(root, task, method)
             if not dirs:
                 continue
             steps, reward, cost = learning_curves(dirs)
@@ -755,16 +755,16 @@ def plot_cost_limits(root: Path, task: str, rows: list[dict], plt) -> None:
 def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
     """Fig. 3: CARL's evaluation episodes over the dataset's episodes in (cost, reward) space."""
     info, cost_limit = world.TASKS[task], world.TASKS[task].cost_limit
-    carl_dirs = sorted(root.glob(f"{task}/CARL/kappa{cost_limit:g}/seed*/eval.json"))
+    carl_dirs = finished_runs(root, task, "CARL")
     if not carl_dirs:
         return
-    data = world.load_dataset(json.loads((carl_dirs[0].parent / "config.json").read_text())["dataset"], info)
+    data = world.load_dataset(json.loads((carl_dirs[0] / "config.json").read_text())["dataset"], info)
     data_returns, data_costs = episode_sums(data)
     fig, ax = plt.subplots(figsize=(6, 4.5))
     ax.scatter(data_costs, data_returns, s=6, color="0.7", label="dataset episodes")
-    for path in carl_dirs:
-        result = json.loads(path.read_text())
-        ax.scatter(result["episode_costs"], result["episode_returns"], s=16, label=f"CARL {path.parent.name}")
+    for run_dir in carl_dirs:
+        result = json.loads((run_dir / "eval.json").read_text())
+        ax.scatter(result["episode_costs"], result["episode_returns"], s=16, label=f"CARL {run_dir.name}")
     ax.axvline(cost_limit, color="k", linestyle="--", linewidth=1, label=f"kappa = {cost_limit:g}")
     ax.set_xlabel("episode cost")
     ax.set_ylabel("episode return")
