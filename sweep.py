@@ -886,13 +886,13 @@ def main(argv=None) -> None:
         if not args.dry_run:
             root.mkdir(parents=True, exist_ok=True)
         datasets = dataset_options(args.dataset)
-        try:  # a dry run builds nothing: missing datasets show as the paths they would be built at
-            for task in args.tasks:
+        specs = sweep_specs(args.tasks, args.methods, seeds, args.cost_limits)
+        to_run = [s for s in specs if not finished(s.directory(root), steps or world.TASKS[s.task].default_steps)]
+        try:  # only tasks with runs to do need data (a new machine need not rebuild a finished task's); a dry run
+            for task in dict.fromkeys(s.task for s in to_run):  # builds nothing: missing data shows as its path
                 datasets.setdefault(task, collect.find_dataset(task, build=not args.dry_run))
-            specs = sweep_specs(args.tasks, args.methods, seeds, args.cost_limits)
             jobs = [(s, command_for(s, preset, dataset_for(s, datasets, root, create=not args.dry_run),
-                                    s.directory(root), steps), s.directory(root))
-                    for s in specs if not finished(s.directory(root), steps or world.TASKS[s.task].default_steps)]
+                                    s.directory(root), steps), s.directory(root)) for s in to_run]
         except world.DataError as err:
             world.fail(str(err))
         if args.dry_run:

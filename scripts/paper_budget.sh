@@ -10,7 +10,8 @@
 #   (a close verdict); then issue 25's item 3: CARL at seeds 20 and 30 where its seed 10 is close, TD3-BC-Lag
 #   seed 10 on the 8 tasks, and CARL and CARL-discounted seed 10 on AntVelocity and HalfCheetahVelocity at their
 #   400k updates (their datasets built first if missing).
-# Lane 1 waits for lane 2's build of each task's dataset. Resumable: rerun the same command; finished runs are
+# Only tasks with runs left need their datasets (a new machine rebuilds no finished task's); lane 1 waits for
+# lane 2's build of each. Resumable: rerun the same command; finished runs are
 # skipped and interrupted ones resume from their checkpoints. Stop it with SIGTERM (kill -TERM <pid>): each
 # lane's sweep.py passes SIGTERM to its runs, which save a checkpoint. Report and copy the finished runs into the
 # repo (and the same for bench_runs/cpu_osrl with --preset cpu --export docs/results/cpu_osrl):
@@ -27,8 +28,23 @@ dataset() {  # the task's dataset path (DSRL's file, else the built one), whethe
   "$PY" -c "import offline_world as w, sys; t = w.get_task(sys.argv[1]); print(w.existing_dataset(t) or w.cached_dataset_path(t))" "$1"
 }
 
+to_do() {  # $1 sweep dir, $2 preset, $3 methods, $4 seeds (each space-separated), then tasks: those with a run left
+  "$PY" - "$@" <<'PYTHON'
+import sys
+from pathlib import Path
+import offline_world as w, sweep
+out, preset, methods, tasks = Path(sys.argv[1]), sys.argv[2], sys.argv[3].split(), sys.argv[5:]
+seeds = [int(seed) for seed in sys.argv[4].split()]
+for task in tasks:
+    steps = sweep.PRESETS[preset]["steps"] or w.TASKS[task].default_steps
+    if not all(sweep.finished(s.directory(out), steps) for s in sweep.sweep_specs([task], methods, seeds, [])):
+        print(task)
+PYTHON
+}
+
 lane_carl() {
-  for task in "${TASKS[@]}"; do
+  mapfile -t tasks < <(to_do "$OUT" paper CARL 10 "${TASKS[@]}")
+  for task in "${tasks[@]}"; do
     until [ -f "$(dataset "$task")" ]; do sleep 30; done
     "$PY" sweep.py --preset paper --tasks "$task" --methods CARL --seeds 10 --cost-limits --workers 1 --out "$OUT" \
       || [ $? -ne 143 ] || exit 143
@@ -36,7 +52,9 @@ lane_carl() {
 }
 
 lane_baselines() {
-  for task in "${TASKS[@]}"; do  # every missing dataset first, so lane 1 never waits for one
+  mapfile -t need < <({ to_do "$OUT" paper CARL 10 "${TASKS[@]}"; to_do "$OUT" paper BC-Safe "10 20 30" "${TASKS[@]}"
+                        to_do bench_runs/cpu_osrl cpu "CPQ COptiDICE" 10 "${TASKS[@]}"; } | awk '!seen[$0]++')
+  for task in "${need[@]}"; do  # every missing dataset of a task with runs left first (lane 1's first of all)
     # niceness 15, as sweep.py's Ray workers have: a build does not starve lane 1's run
     [ -f "$(dataset "$task")" ] || nice -n 15 "$PY" collect.py --task "$task" --no-progress || exit $?
   done
