@@ -755,12 +755,16 @@ def plot_cost_limits(root: Path, task: str, rows: list[dict], plt) -> None:
 
 
 def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
-    """Fig. 3: CARL's evaluation episodes over the dataset's episodes in (cost, reward) space."""
+    """Fig. 3: CARL's evaluation episodes over the dataset's episodes in (cost, reward) space; no figure when the
+    data is not on this machine (a report of copied runs)."""
     info, cost_limit = world.TASKS[task], world.TASKS[task].cost_limit
     carl_dirs = finished_runs(root, task, "CARL")
     if not carl_dirs:
         return
-    data = world.load_dataset(json.loads((carl_dirs[0] / "config.json").read_text())["dataset"], info)
+    try:
+        data = world.load_dataset(json.loads((carl_dirs[0] / "config.json").read_text())["dataset"], info)
+    except (OSError, world.DataError):
+        return
     data_returns, data_costs = episode_sums(data)
     fig, ax = plt.subplots(figsize=(6, 4.5))
     ax.scatter(data_costs, data_returns, s=6, color="0.7", label="dataset episodes")

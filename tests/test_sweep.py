@@ -1,6 +1,7 @@
 """Tests of sweep.py and baselines.py: a tiny sweep end to end, resuming it, the tables and their marks."""
 import csv
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -157,6 +158,19 @@ def test_dry_run_prints_the_plan_and_builds_nothing(tmp_path, monkeypatch, capsy
     assert lines[-1] == "18 runs in the sweep, 18 to run, 4,500,000 updates in all"  # 9 x 200k + 9 x 300k (AntRun)
     assert len(lines) == 19 and all("--task" in line for line in lines[:-1])
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_finished_sweep_needs_no_dataset(tmp_path, monkeypatch, capsys):
+    """On a new machine, a sweep whose runs have all finished (here one exported paper run) looks up no dataset,
+    so it builds none, and still reports its runs."""
+    out = tmp_path / "sweep" / "CarRun" / "CARL" / "kappa5" / "seed10"
+    out.parent.mkdir(parents=True)
+    shutil.copytree(sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10", out)
+    monkeypatch.setattr(sweep.collect, "find_dataset", lambda task, build: pytest.fail(f"looked up {task}'s data"))
+    sweep.main(["--preset", "paper", "--tasks", "CarRun", "--methods", "CARL", "--seeds", "10", "--cost-limits",
+                "--out", str(tmp_path / "sweep")])
+    assert "1 already finished, 0 to run" in capsys.readouterr().err
+    assert [r["method"] for r in csv.DictReader((tmp_path / "sweep" / "results.csv").open())] == ["CARL"]
 
 
 # ---------------------------------------------------------------------------------------------- Ray sweeps
