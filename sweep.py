@@ -892,9 +892,11 @@ def main(argv=None) -> None:
         datasets = dataset_options(args.dataset)
         specs = sweep_specs(args.tasks, args.methods, seeds, args.cost_limits)
         to_run = [s for s in specs if not finished(s.directory(root), steps or world.TASKS[s.task].default_steps)]
-        try:  # only tasks with runs to do need data (a new machine need not rebuild a finished task's); a dry run
-            for task in dict.fromkeys(s.task for s in to_run):  # builds nothing: missing data shows as its path
-                datasets.setdefault(task, collect.find_dataset(task, build=not args.dry_run))
+        # Only tasks with runs to do and no --dataset look their data up (a new machine need not rebuild a finished
+        # task's); a dry run builds nothing: missing data shows as the path it would be built at.
+        try:
+            for task in dict.fromkeys(s.task for s in to_run if s.task not in datasets):
+                datasets[task] = collect.find_dataset(task, build=not args.dry_run)
             jobs = [(s, command_for(s, preset, dataset_for(s, datasets, root, create=not args.dry_run),
                                     s.directory(root), steps), s.directory(root)) for s in to_run]
         except world.DataError as err:

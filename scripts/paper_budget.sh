@@ -2,17 +2,16 @@
 # The paper-budget sweep of issue 25 as one background queue of two runs at a time, 1 thread each:
 #   lane 1: CARL, seed 10, on the 8 Bullet tasks (sweep.py --preset paper: batch 512, 200k / 300k updates,
 #           20 evaluation episodes every 10k);
-#   lane 2: builds each task's dataset that is missing (collect.py, 2 learners), then per task BC-Safe at seeds
-#           10, 20, 30 and issue 27's OSRL rows at the cpu preset (seed 10: CPQ and COptiDICE, in
-#           bench_runs/cpu_osrl), so each task's row is whole as soon as its runs are done;
+#   lane 2: per task BC-Safe at seeds 10, 20, 30 and issue 27's OSRL rows at the cpu preset (seed 10: CPQ and
+#           COptiDICE, in bench_runs/cpu_osrl), so each task's row is whole as soon as its runs are done;
 #   then, behind both lanes, two runs at a time: issue 27's CDT on CarRun and DroneRun (cpu preset, in
 #   bench_runs/cpu_osrl), and CPQ and COptiDICE at seeds 20 and 30 where seed 10's normalized cost is 0.5-2
 #   (a close verdict); then issue 25's item 3: CARL at seeds 20 and 30 where its seed 10 is close, TD3-BC-Lag
 #   seed 10 on the 8 tasks, and CARL and CARL-discounted seed 10 on AntVelocity and HalfCheetahVelocity at their
 #   400k updates (their datasets built first if missing).
-# Only tasks with runs left need their datasets (a new machine rebuilds no finished task's); lane 1 waits for
-# lane 2's build of each. Resumable: rerun the same command; finished runs are
-# skipped and interrupted ones resume from their checkpoints. Stop it with SIGTERM (kill -TERM <pid>): each
+# A missing dataset is built (collect.py, 2 learners) when a lane gets to its task, by lane 1 where lane 1 still
+# has the task to run; only tasks with runs left need their data (a new machine rebuilds no finished task's).
+# Resumable: rerun the same command; finished runs are skipped and interrupted ones resume from their checkpoints. Stop it with SIGTERM (kill -TERM <pid>): each
 # lane's sweep.py passes SIGTERM to its runs, which save a checkpoint. Report and copy the finished runs into the
 # repo (and the same for bench_runs/cpu_osrl with --preset cpu --export docs/results/cpu_osrl):
 #   python sweep.py --report --preset paper --out bench_runs/paper --export docs/results/paper
@@ -42,23 +41,29 @@ for task in tasks:
 PYTHON
 }
 
-lane_carl() {
+build() {  # $1 task: its dataset, built if missing; niceness 15, as sweep.py's Ray workers have, so that a build
+           # does not starve the other lane's run
+  [ -f "$(dataset "$1")" ] || nice -n 15 "$PY" collect.py --task "$1" --no-progress
+}
+
+lane_carl() {  # builds its tasks' datasets itself, each when it gets to the task
   mapfile -t tasks < <(to_do "$OUT" paper CARL 10 "${TASKS[@]}")
   for task in "${tasks[@]}"; do
-    until [ -f "$(dataset "$task")" ]; do sleep 30; done
+    build "$task" || exit $?
     "$PY" sweep.py --preset paper --tasks "$task" --methods CARL --seeds 10 --cost-limits --workers 1 --out "$OUT" \
       || [ $? -ne 143 ] || exit 143
   done
 }
 
-lane_baselines() {
-  mapfile -t need < <({ to_do "$OUT" paper CARL 10 "${TASKS[@]}"; to_do "$OUT" paper BC-Safe "10 20 30" "${TASKS[@]}"
-                        to_do bench_runs/cpu_osrl cpu "CPQ COptiDICE" 10 "${TASKS[@]}"; } | awk '!seen[$0]++')
-  for task in "${need[@]}"; do  # every missing dataset of a task with runs left first (lane 1's first of all)
-    # niceness 15, as sweep.py's Ray workers have: a build does not starve lane 1's run
-    [ -f "$(dataset "$task")" ] || nice -n 15 "$PY" collect.py --task "$task" --no-progress || exit $?
-  done
+lane_baselines() {  # waits for lane 1's build of a task that lane 1 has yet to run, else builds the data itself
+  mapfile -t carl_tasks < <(to_do "$OUT" paper CARL 10 "${TASKS[@]}")
   for task in "${TASKS[@]}"; do
+    left=$(to_do "$OUT" paper BC-Safe "10 20 30" "$task"; to_do bench_runs/cpu_osrl cpu "CPQ COptiDICE" 10 "$task")
+    [ -n "$left" ] || continue
+    if [[ " ${carl_tasks[*]} " == *" $task "* ]]; then
+      until [ -f "$(dataset "$task")" ] || ! kill -0 "$lane1" 2>/dev/null; do sleep 30; done
+    fi
+    build "$task" || exit $?
     "$PY" sweep.py --preset paper --tasks "$task" --methods BC-Safe --seeds 10 20 30 --cost-limits --workers 1 \
       --out "$OUT" || [ $? -ne 143 ] || exit 143
     "$PY" sweep.py --preset cpu --tasks "$task" --methods CPQ COptiDICE --seeds 10 --cost-limits --workers 1 \

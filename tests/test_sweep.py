@@ -173,6 +173,15 @@ def test_a_finished_sweep_needs_no_dataset(tmp_path, monkeypatch, capsys):
     assert [r["method"] for r in csv.DictReader((tmp_path / "sweep" / "results.csv").open())] == ["CARL"]
 
 
+def test_a_task_given_its_dataset_looks_up_no_other(tmp_path, monkeypatch, capsys):
+    """--dataset CarRun=FILE: the sweep runs on FILE and never looks for (or builds) CarRun's default data."""
+    dataset = write_dataset(tmp_path / "tiny.hdf5")
+    monkeypatch.setattr(sweep.collect, "find_dataset", lambda task, build: pytest.fail(f"looked up {task}'s data"))
+    sweep.main(["--preset", "smoke", "--methods", "CARL", "--cost-limits", "--dataset", f"CarRun={dataset}",
+                "--out", str(tmp_path / "sweep"), "--dry-run"])
+    assert f"--dataset {dataset} " in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------------------------------------- Ray sweeps
 def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, capsys):
     """BC-Safe fails on data without a safe episode; the sweep names it with its error line and CARL still finishes."""
