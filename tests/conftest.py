@@ -5,6 +5,7 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, settings
 
 import offline_world as world
@@ -15,6 +16,15 @@ settings.register_profile(
 )
 settings.register_profile("dev", max_examples=200, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+@pytest.fixture(autouse=True)
+def empty_dataset_directories(tmp_path_factory, monkeypatch):
+    """Every test sees empty dataset directories, so none reads the user's data or leaves a build in it (a sweep
+    test once built CarRun's default dataset, 4 min of every CI run on a fresh machine)."""
+    root = tmp_path_factory.mktemp("datasets")
+    monkeypatch.setenv("CARL_DATA_DIR", str(root / "carl"))
+    monkeypatch.setenv("DSRL_DATASET_DIR", str(root / "dsrl"))
 
 
 def write_dataset(path: Path, n: int = 600, seed: int = 0, task: world.Task = world.TASKS["CarRun"], **override) -> Path:
