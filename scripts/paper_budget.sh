@@ -110,8 +110,13 @@ lane_carl > "$OUT/lane_carl.log" 2>&1 &
 lane1=$!
 lane_baselines > "$OUT/lane_baselines.log" 2>&1 &
 lane2=$!
-stop() {  # the lanes' children first (sweep.py checkpoints its runs), then the lanes themselves
-  pkill -TERM -P "$lane1"; pkill -TERM -P "$lane2"; sleep 2; kill -TERM "$lane1" "$lane2" 2>/dev/null; exit 143
+stop() {  # the lanes are paused (so that neither starts its next command), their children get SIGTERM (sweep.py
+          # checkpoints its runs, collect.py removes its partial file), then the lanes are killed
+  kill -STOP "$lane1" "$lane2" 2>/dev/null
+  children=$(pgrep -P "$lane1"; pgrep -P "$lane2")
+  [ -z "$children" ] || kill -TERM $children 2>/dev/null
+  kill -KILL "$lane1" "$lane2" 2>/dev/null
+  exit 143
 }
 trap stop TERM INT
 wait "$lane1" "$lane2"
