@@ -286,7 +286,7 @@ NUMERIC_FIELDS = {"cost_limit": float, "seed": int, "steps": int, "norm_reward":
 
 
 def collect_results(root: Path) -> list[dict]:
-    rows, summaries = [], {}  # summaries: (dataset path, task) -> data_summary, read once per file
+    rows, summaries = [], {}  # summaries: (dataset, sha256, task) -> data_summary, read once per file
     for eval_path in sorted(root.glob("*/*/kappa*/seed*/eval.json")):
         run_dir = eval_path.parent
         result = json.loads(eval_path.read_text())
@@ -300,13 +300,13 @@ def collect_results(root: Path) -> list[dict]:
             "cost": result["cost_mean"], "eval_episodes": result["episodes"],
             "train_time_s": float(progress[-1]["time_s"]) if progress else "",
             "dataset": Path(config["dataset"]).name, "dataset_sha256": config.get("dataset_sha256", ""),
-            "data_source": describe_data(Path(config["dataset"])),
         })
-        key = (config["dataset"], result["task"])
-        if key not in summaries:
-            summaries[key] = data_summary(Path(config["dataset"]), result["task"])
-        summary = summaries[key] or {}
-        rows[-1] |= {f"data_{name}": summary.get(name, "") for name in DATA_FIELDS}
+        key = (config["dataset"], config.get("dataset_sha256"), result["task"])
+        if key not in summaries:  # a copied run's data may be on another machine: then export_runs' copy of it
+            summaries[key] = data_summary(Path(config["dataset"]), result["task"]) or config.get("data", {})
+        data = summaries[key]
+        rows[-1] |= {"data_source": data.get("source") or describe_data(Path(config["dataset"])),
+                     **{f"data_{name}": data.get(name, "") for name in DATA_FIELDS}}
     return rows
 
 
@@ -440,16 +440,16 @@ SAFETY_METHODS = ("CARL", "TD3-BC", "BC-Safe", "CPQ", "COptiDICE", "CDT", "TD3-B
 
 
 def data_summary(path: Path, task: str) -> dict | None:
-    """What the safety table says of a task's data: episodes, their reward range beside DSRL's, the share of
-    episodes with cost <= kappa. None when the file is not on this machine (a report of copied runs)."""
+    """What the tables say of a task's data: where it came from, its episodes, their reward range beside DSRL's,
+    the share of episodes with cost <= kappa. None when the file is not on this machine (a report of copied runs)."""
     info = world.TASKS[task]
     try:
         data = world.load_dataset(path, info)
     except (OSError, world.DataError):
         return None
     returns, costs = episode_sums(data)
-    return {"episodes": len(returns), "reward_min": float(np.min(returns)), "reward_max": float(np.max(returns)),
-            "dsrl_min": info.return_min, "dsrl_max": info.return_max,
+    return {"source": describe_data(path), "episodes": len(returns), "reward_min": float(np.min(returns)),
+            "reward_max": float(np.max(returns)), "dsrl_min": info.return_min, "dsrl_max": info.return_max,
             "safe_share": float(np.mean(np.asarray(costs) <= info.cost_limit))}
 
 
@@ -653,8 +653,9 @@ def plot_cost_over_training(root: Path, method: str = "CARL", short_budget: int 
 
 
 def export_runs(root: Path, dest: Path) -> int:
-    """Copy each finished run's config.json (its dataset named by file name and sha256, no machine path),
-    progress.csv and eval.json from `root` to `dest` in the same layout, with the reports; returns the runs."""
+    """Copy each finished run's config.json (its dataset named by file name and sha256, no machine path, and with
+    the data's columns, so that a report of the copies needs no data), progress.csv and eval.json from `root` to
+    `dest` in the same layout, with the reports; returns the runs."""
     import shutil
 
     runs = 0
@@ -663,7 +664,9 @@ def export_runs(root: Path, dest: Path) -> int:
         target = dest / run_dir.relative_to(root)
         target.mkdir(parents=True, exist_ok=True)
         config = json.loads((run_dir / "config.json").read_text())
+        data = data_summary(Path(config["dataset"]), json.loads(eval_path.read_text())["task"])
         config |= {"dataset": Path(config["dataset"]).name, "out": str(run_dir.relative_to(root))}
+        config["data"] = data or config.get("data", {})  # a copied run keeps what its own export stored
         world.write_json(config, target / "config.json")
         for name in ("progress.csv", "eval.json"):
             shutil.copyfile(run_dir / name, target / name)

@@ -173,6 +173,20 @@ def test_a_finished_sweep_needs_no_dataset(tmp_path, monkeypatch, capsys):
     assert [r["method"] for r in csv.DictReader((tmp_path / "sweep" / "results.csv").open())] == ["CARL"]
 
 
+def test_exported_runs_keep_their_data_columns_without_the_data(tmp_path):
+    """export_runs stores the data's columns with each copied run, so a report of the copies on a machine
+    without the file still says what the data was (here the file is deleted after the export)."""
+    run = tmp_path / "runs" / "CarRun" / "CARL" / "kappa5" / "seed10"
+    shutil.copytree(sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10", run)
+    dataset = write_dataset(tmp_path / "tiny.hdf5", costs=np.r_[np.zeros(400), np.ones(200)])  # 3 episodes
+    config = json.loads((run / "config.json").read_text())
+    world.write_json(config | {"dataset": str(dataset)}, run / "config.json")
+    sweep.export_runs(tmp_path / "runs", tmp_path / "copies")
+    dataset.unlink()
+    [row] = sweep.collect_results(tmp_path / "copies")
+    assert (row["data_source"], row["data_episodes"], row["data_safe_share"]) == ("tiny.hdf5", 3, 2 / 3)
+
+
 def test_a_task_given_its_dataset_looks_up_no_other(tmp_path, monkeypatch, capsys):
     """--dataset CarRun=FILE: the sweep runs on FILE and never looks for (or builds) CarRun's default data."""
     dataset = write_dataset(tmp_path / "tiny.hdf5")
