@@ -658,15 +658,17 @@ def export_runs(root: Path, dest: Path) -> int:
     `dest` in the same layout, with the reports; returns the runs."""
     import shutil
 
-    runs = 0
+    runs, summaries = 0, {}  # summaries: (dataset, task) -> data_summary, read once per file
     for eval_path in sorted(root.glob("*/*/kappa*/seed*/eval.json")):
         run_dir = eval_path.parent
         target = dest / run_dir.relative_to(root)
         target.mkdir(parents=True, exist_ok=True)
         config = json.loads((run_dir / "config.json").read_text())
-        data = data_summary(Path(config["dataset"]), json.loads(eval_path.read_text())["task"])
+        key = (config["dataset"], json.loads(eval_path.read_text())["task"])
+        if key not in summaries:
+            summaries[key] = data_summary(Path(key[0]), key[1])
         config |= {"dataset": Path(config["dataset"]).name, "out": str(run_dir.relative_to(root))}
-        config["data"] = data or config.get("data", {})  # a copied run keeps what its own export stored
+        config["data"] = summaries[key] or config.get("data", {})  # a copied run keeps what its own export stored
         world.write_json(config, target / "config.json")
         for name in ("progress.csv", "eval.json"):
             shutil.copyfile(run_dir / name, target / name)

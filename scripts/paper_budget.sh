@@ -11,9 +11,10 @@
 #   400k updates (their datasets built first if missing).
 # A missing dataset is built (collect.py, 2 learners) when a lane gets to its task, by lane 1 where lane 1 still
 # has the task to run; only tasks with runs left need their data (a new machine rebuilds no finished task's).
-# Resumable: rerun the same command; finished runs are skipped and interrupted ones resume from their checkpoints. Stop it with SIGTERM (kill -TERM <pid>): each
-# lane's sweep.py passes SIGTERM to its runs, which save a checkpoint. Report and copy the finished runs into the
-# repo (and the same for bench_runs/cpu_osrl with --preset cpu --export docs/results/cpu_osrl):
+# Resumable: rerun the same command; finished runs are skipped and interrupted ones resume from their checkpoints.
+# Stop it with SIGTERM (kill -TERM <pid>): each lane's sweep.py passes SIGTERM to its runs, which save a checkpoint.
+# Report and copy the finished runs into the repo (and the same for bench_runs/cpu_osrl with --preset cpu --export
+# docs/results/cpu_osrl):
 #   python sweep.py --report --preset paper --out bench_runs/paper --export docs/results/paper
 #   nohup scripts/paper_budget.sh > logs/paper_budget.log 2>&1 &
 set -uo pipefail

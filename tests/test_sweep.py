@@ -12,6 +12,8 @@ import offline_world as world
 import sweep
 from conftest import sigint_as_in, write_dataset
 
+EXPORTED_RUN = sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10"  # a finished run
+
 
 def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
     dataset = write_dataset(tmp_path / "tiny.hdf5")
@@ -163,9 +165,7 @@ def test_dry_run_prints_the_plan_and_builds_nothing(tmp_path, monkeypatch, capsy
 def test_a_finished_sweep_needs_no_dataset(tmp_path, monkeypatch, capsys):
     """On a new machine, a sweep whose runs have all finished (here one exported paper run) looks up no dataset,
     so it builds none, and still reports its runs."""
-    out = tmp_path / "sweep" / "CarRun" / "CARL" / "kappa5" / "seed10"
-    out.parent.mkdir(parents=True)
-    shutil.copytree(sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10", out)
+    shutil.copytree(EXPORTED_RUN, tmp_path / "sweep" / EXPORTED_RUN.relative_to(EXPORTED_RUN.parents[3]))
     monkeypatch.setattr(sweep.collect, "find_dataset", lambda task, build: pytest.fail(f"looked up {task}'s data"))
     sweep.main(["--preset", "paper", "--tasks", "CarRun", "--methods", "CARL", "--seeds", "10", "--cost-limits",
                 "--out", str(tmp_path / "sweep")])
@@ -176,8 +176,8 @@ def test_a_finished_sweep_needs_no_dataset(tmp_path, monkeypatch, capsys):
 def test_exported_runs_keep_their_data_columns_without_the_data(tmp_path):
     """export_runs stores the data's columns with each copied run, so a report of the copies on a machine
     without the file still says what the data was (here the file is deleted after the export)."""
-    run = tmp_path / "runs" / "CarRun" / "CARL" / "kappa5" / "seed10"
-    shutil.copytree(sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10", run)
+    run = tmp_path / "runs" / EXPORTED_RUN.relative_to(EXPORTED_RUN.parents[3])
+    shutil.copytree(EXPORTED_RUN, run)
     dataset = write_dataset(tmp_path / "tiny.hdf5", costs=np.r_[np.zeros(400), np.ones(200)])  # 3 episodes
     config = json.loads((run / "config.json").read_text())
     world.write_json(config | {"dataset": str(dataset)}, run / "config.json")
