@@ -286,7 +286,7 @@ NUMERIC_FIELDS = {"cost_limit": float, "seed": int, "steps": int, "norm_reward":
 
 
 def collect_results(root: Path) -> list[dict]:
-    rows, summaries = [], {}  # summaries: (dataset, sha256, task) -> data_summary, read once per file
+    rows, summaries = [], {}
     for eval_path in sorted(root.glob("*/*/kappa*/seed*/eval.json")):
         run_dir = eval_path.parent
         result = json.loads(eval_path.read_text())
@@ -301,13 +301,19 @@ def collect_results(root: Path) -> list[dict]:
             "train_time_s": float(progress[-1]["time_s"]) if progress else "",
             "dataset": Path(config["dataset"]).name, "dataset_sha256": config.get("dataset_sha256", ""),
         })
-        key = (config["dataset"], config.get("dataset_sha256"), result["task"])
-        if key not in summaries:  # a copied run's data may be on another machine: then export_runs' copy of it
-            summaries[key] = data_summary(Path(config["dataset"]), result["task"]) or config.get("data", {})
-        data = summaries[key]
+        data = run_data(config, result["task"], summaries)
         rows[-1] |= {"data_source": data.get("source") or describe_data(Path(config["dataset"])),
                      **{f"data_{name}": data.get(name, "") for name in DATA_FIELDS}}
     return rows
+
+
+def run_data(config: dict, task: str, summaries: dict) -> dict:
+    """A run's data columns: data_summary of its file (read once per file into `summaries`), or, where the file is
+    not on this machine, what export_runs stored with the copied run ({} if neither)."""
+    key = (config["dataset"], config.get("dataset_sha256"), task)
+    if key not in summaries:
+        summaries[key] = data_summary(Path(config["dataset"]), task)
+    return summaries[key] or config.get("data", {})
 
 
 def read_results(path: Path) -> list[dict]:
@@ -658,17 +664,14 @@ def export_runs(root: Path, dest: Path) -> int:
     `dest` in the same layout, with the reports; returns the runs."""
     import shutil
 
-    runs, summaries = 0, {}  # summaries: (dataset, task) -> data_summary, read once per file
+    runs, summaries = 0, {}
     for eval_path in sorted(root.glob("*/*/kappa*/seed*/eval.json")):
         run_dir = eval_path.parent
         target = dest / run_dir.relative_to(root)
         target.mkdir(parents=True, exist_ok=True)
         config = json.loads((run_dir / "config.json").read_text())
-        key = (config["dataset"], json.loads(eval_path.read_text())["task"])
-        if key not in summaries:
-            summaries[key] = data_summary(Path(key[0]), key[1])
-        config |= {"dataset": Path(config["dataset"]).name, "out": str(run_dir.relative_to(root))}
-        config["data"] = summaries[key] or config.get("data", {})  # a copied run keeps what its own export stored
+        data = run_data(config, json.loads(eval_path.read_text())["task"], summaries)
+        config |= {"dataset": Path(config["dataset"]).name, "out": str(run_dir.relative_to(root)), "data": data}
         world.write_json(config, target / "config.json")
         for name in ("progress.csv", "eval.json"):
             shutil.copyfile(run_dir / name, target / name)
