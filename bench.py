@@ -1,8 +1,10 @@
-"""Benchmarks: the update's throughput against a plain reference, a profile of it, and evaluation's speed.
+"""Benchmarks: the update's throughput against a plain reference, a profile of it, evaluation's speed and every
+method's speed.
 
     python bench.py --throughput                           # updates/s of carl.py's update vs a plain one
     python bench.py --profile                              # where 50 CARL updates at batch 512 spend their time
     python bench.py --eval-speed --tasks PointGoal2        # evaluation's share of a run, 1 process vs workers
+    python bench.py --method-speed --threads 1             # updates/s of each method, and hours per run
 
 Run them on a quiet machine (no sweep or build beside them), and compare ratios measured in one run: the
 machines differ (docs/throughput.md). Sweeps and their reports are sweep.py's.
@@ -188,11 +190,14 @@ def measure_pair(ours, theirs, seconds: float, rounds: int = 10) -> tuple[float,
 
 
 def synthetic_car_run_data(n: int = 10_000) -> dict[str, np.ndarray]:
-    """Random transitions with CarRun's shapes: the throughput measurements need shapes, not a real dataset."""
+    """Random transitions with CarRun's shapes, in episodes of its 200 steps whose per-step cost rate ranges over
+    0 .. 0.2 (so that some are within kappa, as BC-Safe needs): the speed measurements need shapes, not real data."""
     task, rng = world.TASKS["CarRun"], np.random.default_rng(0)
+    cost_rate = np.repeat(rng.uniform(0, 0.2, -(-n // task.max_steps)), task.max_steps)[:n]
+    timeouts = (np.arange(n) % task.max_steps == task.max_steps - 1) | (np.arange(n) == n - 1)
     data = {"observations": rng.normal(size=(n, task.obs_dim)), "next_observations": rng.normal(size=(n, task.obs_dim)),
             "actions": rng.uniform(-1, 1, (n, task.act_dim)), "rewards": rng.uniform(0, 3, n),
-            "costs": (rng.uniform(size=n) < 0.2).astype(float), "terminals": np.zeros(n), "timeouts": np.zeros(n)}
+            "costs": (rng.uniform(size=n) < cost_rate).astype(float), "terminals": np.zeros(n), "timeouts": timeouts}
     return {k: v.astype(np.float32) for k, v in data.items()}
 
 
@@ -253,6 +258,67 @@ def profile_update(batch: int = 512, updates: int = 50) -> str:
     return (events.table(sort_by="self_cpu_time_total", row_limit=12) +
             f"\nmatmul share of the update's time: {100 * matmul / total:.0f}% "
             f"({total / updates / 1000:.1f} ms per update under the profiler, {torch.get_num_threads()} threads)")
+
+
+# ---------------------------------------------------------------------------------------------- method speed
+SPEED_METHODS = ("CARL", "TD3-BC", "CARL-IQL", "BC-Safe", "TD3-BC-Lag", "CPQ", "COptiDICE", "CDT")
+
+
+def method_learners(script: str) -> dict[str, carl.LearnerFactory]:
+    """The learners of the script that sweep.py runs a method with."""
+    if script == "baselines.py":
+        import baselines
+        return baselines.BASELINES
+    if script == "osrl_baselines.py":
+        import osrl_baselines
+        return osrl_baselines.OSRL_LEARNERS
+    return carl.LEARNERS
+
+
+def method_run(method: str, batch: int, device: str, data: dict[str, np.ndarray]) -> carl.Run:
+    """The run that sweep.py's `method` trains, built from the same options, on `data` (CarRun's shapes)."""
+    import sweep
+
+    script, options, _ = sweep.METHODS[method]
+    learners = method_learners(script)
+    args = carl.parse_args([option.replace("{mk}", "1") for option in options] +
+                           ["--task", "CarRun", "--batch-size", str(batch), "--seed", "0", "--device", device],
+                           learners)
+    cfg = carl.config_from_args(args, getattr(args, "method", next(iter(learners))))
+    return carl.build_run(cfg, data, learners)
+
+
+def method_speed(methods: list[str], seconds: float, batches: list[int], threads: list[int],
+                 devices: list[str]) -> str:
+    """Updates/s of each method's own update (what one run of it does between evaluations) on CarRun's shapes,
+    and what that makes of the updates of a cpu-preset run (15k) and of a paper-budget one (200k), evaluations
+    not counted. A method whose library does not import gets a row that says so."""
+    import torch
+
+    import osrl_baselines
+    import sweep
+
+    data = synthetic_car_run_data()
+    lines = ["| method | device | threads | batch | updates/s | 15k updates (min) | 200k updates (h) |",
+             "|---|---|---|---|---|---|---|"]
+    for method in methods:
+        script, options, _ = sweep.METHODS[method]
+        missing = script == "osrl_baselines.py" and osrl_baselines.osrl_missing(options[-1])
+        if missing:
+            lines.append(f"| {method} | {missing} | | | | | |")
+            continue
+        for device in devices:
+            for thread_count in (threads if device == "cpu" else [torch.get_num_threads()]):
+                torch.set_num_threads(thread_count)
+                for batch in batches:
+                    run = method_run(method, batch, device, data)
+                    sample = lambda: run.buffer.sample(batch)  # noqa: E731
+                    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+                    rate = measure_rate(lambda: (run.learner.update(sample), sync()), seconds, warmup=3)
+                    lines.append(f"| {method} | {device} | {thread_count if device == 'cpu' else '-'} | {batch} | "
+                                 f"{rate:.1f} | {15_000 / rate / 60:.3g} | {200_000 / rate / 3600:.3g} |")
+                    print(lines[-1], flush=True)
+    return "\n".join(lines)
 
 
 def matmul_peak(batch: int, hidden: int, device: str) -> float:
@@ -331,16 +397,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     job.add_argument("--throughput", action="store_true", help="measure updates/s, ours against a plain reference")
     job.add_argument("--profile", action="store_true", help="profile 50 CARL updates at batch 512")
     job.add_argument("--eval-speed", action="store_true", help="time evaluation episodes on --tasks")
+    job.add_argument("--method-speed", action="store_true",
+                     help="updates/s of each of --methods' own update, and the hours that makes of a run")
     p.add_argument("--seconds", type=float, default=5.0,
-                   help="--throughput: seconds per implementation and cell, in 10 alternating slices (default: 5)")
-    p.add_argument("--batches", nargs="+", type=int, default=[512, 256], help="--throughput: batch sizes")
-    p.add_argument("--threads", nargs="+", type=int, default=[1, 2], help="--throughput: CPU thread counts")
+                   help="--throughput: seconds per implementation and cell, in 10 alternating slices; "
+                        "--method-speed: seconds per method and cell (default: 5)")
+    p.add_argument("--batches", nargs="+", type=int, default=[512, 256],
+                   help="--throughput, --method-speed: batch sizes (default: 512 256)")
+    p.add_argument("--threads", nargs="+", type=int, default=[1, 2],
+                   help="--throughput, --method-speed: CPU thread counts (default: 1 2)")
     p.add_argument("--tasks", nargs="+", default=["CarRun"], help="--eval-speed: tasks (default: CarRun)")
+    p.add_argument("--methods", nargs="+", default=list(SPEED_METHODS),
+                   help=f"--method-speed: sweep.py's method names (default: {' '.join(SPEED_METHODS)})")
     args = p.parse_args(argv)
     try:
         args.tasks = [world.resolve_task(name) for name in args.tasks]
     except ValueError as err:
         p.error(str(err))
+    import sweep
+
+    unknown = sorted(set(args.methods) - set(sweep.METHODS))
+    if unknown:
+        p.error(f"--methods: unknown {', '.join(unknown)} (sweep.py's are {', '.join(sweep.METHODS)})")
     if args.seconds <= 0 or min(args.batches) < 1 or min(args.threads) < 1:
         p.error("--seconds must be > 0, --batches and --threads >= 1")
     missing = [world.env_missing(world.TASKS[name]) for name in args.tasks]
@@ -359,7 +437,10 @@ def main(argv=None) -> None:
         import torch
 
         devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-        print(throughput(args.seconds, args.batches, args.threads, devices))
+        if args.method_speed:
+            print(method_speed(args.methods, args.seconds, args.batches, args.threads, devices))
+        else:
+            print(throughput(args.seconds, args.batches, args.threads, devices))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Tests of bench.py: the throughput table, the FLOP count, the profile."""
+"""Tests of bench.py: the throughput table, the FLOP count, the profile, the methods' speed."""
+import numpy as np
 import pytest
 
 import bench
@@ -24,3 +25,32 @@ def test_profile_reports_the_matmul_share():
     text = bench.profile_update(batch=32, updates=3)
     share = float(text.split("matmul share of the update's time: ")[1].split("%")[0])
     assert 0 < share <= 100 and "aten::" in text
+
+
+def test_method_speed_has_a_row_per_method_with_its_run_lengths():
+    methods = ["CARL", "BC-Safe", "CPQ", "CDT"]
+    table = bench.method_speed(methods, seconds=0.05, batches=[16], threads=[1], devices=["cpu"])
+    rows = [line.split("|")[1:-1] for line in table.splitlines()[2:]]
+    assert [row[0].strip() for row in rows] == methods
+    for row in rows:
+        if "OSRL" in row[1]:  # the OSRL methods' row says so where OSRL does not import
+            continue
+        rate, minutes, hours = (float(x) for x in row[4:7])
+        assert rate > 0
+        assert minutes == pytest.approx(15_000 / rate / 60, rel=0.05)  # rate is shown to 0.1
+        assert hours == pytest.approx(200_000 / rate / 3600, rel=0.05)
+
+
+def test_synthetic_data_has_episodes_within_and_over_kappa():
+    data = bench.synthetic_car_run_data()
+    ends = np.flatnonzero(data["timeouts"])
+    assert ends[0] == 199 and ends[-1] == len(data["rewards"]) - 1
+    episode_costs = np.add.reduceat(data["costs"], np.r_[0, ends[:-1] + 1])
+    assert (episode_costs <= 5).any() and (episode_costs > 5).any()
+
+
+def test_method_speed_refuses_an_unknown_method(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        bench.parse_args(["--method-speed", "--methods", "CARL", "NoSuchMethod"])
+    assert exit_info.value.code == 2
+    assert "NoSuchMethod" in capsys.readouterr().err
