@@ -77,3 +77,12 @@ def save_figure(figure, path: str, prog: str) -> None:
 def print_json_line(counts: dict) -> None:
     """The last line of every run: the counts as one JSON object."""
     print(json.dumps(counts, sort_keys=True))
+
+
+def finish(args, figure, prog: str, wall: float, **record) -> None:
+    """The end of every run: its figure written to --out, then the run's settings, wall time and `record` as the
+    JSON line."""
+    save_figure(figure, args.out, prog)
+    print(f"figure written to {args.out}")
+    print_json_line({"trials": args.trials, "seed": args.seed, "max_states": args.max_states,
+                     "max_actions": args.max_actions, "wall_time_s": round(wall, 2), **record})

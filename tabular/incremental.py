@@ -721,13 +721,10 @@ def main(argv=None) -> None:
     for name, n in limit_check.items():
         print(f"large-step limit vs tabular.oscillation '{name}': {n['agree']}/{n['compared']} CMDPs agree "
               f"(cycles: {n['incremental_cycles']} incremental, {n['discrete_cycles']} discrete)")
-    cli.save_figure(plot(report, args.steps, GROUPS), args.out, "python -m tabular.incremental")
-    print(f"figure written to {args.out}")
-    cli.print_json_line({"trials": args.trials, "seed": args.seed, "max_states": args.max_states,
-                         "max_actions": args.max_actions, "iterations": args.iterations, "window": WINDOW,
-                         "step_grid": list(args.steps), "selected": sizes,
-                         "selected_trials": {g: [t for t, _ in m] for g, m in selected.items()},
-                         "wall_time_s": round(wall, 2), "settings": report, "large_step_limit": limit_check})
+    cli.finish(args, plot(report, args.steps, GROUPS), "python -m tabular.incremental", wall,
+               iterations=args.iterations, window=WINDOW, step_grid=list(args.steps), selected=sizes,
+               selected_trials={g: [t for t, _ in m] for g, m in selected.items()}, settings=report,
+               large_step_limit=limit_check)
 
 
 if __name__ == "__main__":

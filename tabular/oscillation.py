@@ -305,10 +305,7 @@ def main(argv=None) -> None:
     print("\n".join(summary_lines(counts)))
     for name, (size, trial, period) in cycling.items():
         print(f"smallest cycle for {name}: trial {trial} (S*A={size}, period {period})")
-    cli.save_figure(plot(counts), args.out, "python -m tabular.oscillation")
-    print(f"figure written to {args.out}")
-    cli.print_json_line({"trials": args.trials, "seed": args.seed, "max_states": args.max_states,
-                         "max_actions": args.max_actions, "wall_time_s": round(wall, 2), "variants": counts})
+    cli.finish(args, plot(counts), "python -m tabular.oscillation", wall, variants=counts)
 
 
 if __name__ == "__main__":

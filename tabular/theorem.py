@@ -308,10 +308,7 @@ def main(argv=None) -> None:
         print(f"smallest {direction} failure for {case}: trial {trial}")
         if args.show_examples:
             print(format_counterexample(cmdp, case.split("/")[0]))
-    cli.save_figure(plot(counts), args.out, "python -m tabular.theorem")
-    print(f"figure written to {args.out}")
-    cli.print_json_line({"trials": args.trials, "seed": args.seed, "max_states": args.max_states,
-                         "max_actions": args.max_actions, "wall_time_s": round(wall, 2), "cases": counts})
+    cli.finish(args, plot(counts), "python -m tabular.theorem", wall, cases=counts)
 
 
 if __name__ == "__main__":
