@@ -414,11 +414,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         args.tasks = [world.resolve_task(name) for name in args.tasks]
     except ValueError as err:
         p.error(str(err))
-    import sweep
+    if args.method_speed:
+        import sweep
 
-    unknown = sorted(set(args.methods) - set(sweep.METHODS))
-    if unknown:
-        p.error(f"--methods: unknown {', '.join(unknown)} (sweep.py's are {', '.join(sweep.METHODS)})")
+        unknown = sorted(set(args.methods) - set(sweep.METHODS))
+        if unknown:
+            p.error(f"--methods: unknown {', '.join(unknown)} (sweep.py's are {', '.join(sweep.METHODS)})")
     if args.seconds <= 0 or min(args.batches) < 1 or min(args.threads) < 1:
         p.error("--seconds must be > 0, --batches and --threads >= 1")
     missing = [world.env_missing(world.TASKS[name]) for name in args.tasks]
