@@ -201,42 +201,55 @@ def synthetic_car_run_data(n: int = 10_000) -> dict[str, np.ndarray]:
     return {k: v.astype(np.float32) for k, v in data.items()}
 
 
-def throughput(seconds: float, batches: list[int], threads: list[int], devices: list[str],
-               backbones: tuple[str, ...] = ("td3bc", "iql")) -> str:
+def device_sync(device: str):
+    """What waits for the work queued on `device`: torch.cuda.synchronize on a GPU, nothing on the CPU."""
     import torch
 
-    task, data = world.TASKS["CarRun"], synthetic_car_run_data()
-    lines = ["| device | threads | batch | backbone | carl.py upd/s | reference upd/s | ratio | carl.py GFLOP/s | "
-             "matmul peak GFLOP/s | % of peak |", "|---|---|---|---|---|---|---|---|---|---|"]
+    return torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+
+
+def timing_cells(devices: list[str], threads: list[int], batches: list[int]):
+    """Each (device, threads column, batch) cell to time, with torch's thread count set for it: every thread count
+    on the CPU, torch's own one on a GPU (shown as '-')."""
+    import torch
+
     for device in devices:
         for thread_count in (threads if device == "cpu" else [torch.get_num_threads()]):
             torch.set_num_threads(thread_count)
             for batch in batches:
-                peak = matmul_peak(batch, carl.Config.hidden, device)
-                for backbone in backbones:
-                    cfg = carl.Config(task="CarRun", device=device, batch_size=batch, seed=0, backbone=backbone)
-                    run = carl.build_run(cfg, data)
-                    sample = lambda: run.buffer.sample(batch)  # noqa: E731
-                    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+                yield device, str(thread_count) if device == "cpu" else "-", batch
 
-                    def ours():
-                        run.learner.update(sample)
-                        sync()
 
-                    relabel = reference_relabel_fn(cfg, task.obs_dim, task.act_dim, run.learner.penalty_size,
-                                                   run.learner.budget, run.learner.cost_critic.q_max)
-                    reference = REFERENCE_UPDATES[backbone](cfg, task.obs_dim, task.act_dim, relabel)
+def throughput(seconds: float, batches: list[int], threads: list[int], devices: list[str],
+               backbones: tuple[str, ...] = ("td3bc", "iql")) -> str:
+    task, data = world.TASKS["CarRun"], synthetic_car_run_data()
+    lines = ["| device | threads | batch | backbone | carl.py upd/s | reference upd/s | ratio | carl.py GFLOP/s | "
+             "matmul peak GFLOP/s | % of peak |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for device, thread_column, batch in timing_cells(devices, threads, batches):
+        peak = matmul_peak(batch, carl.Config.hidden, device)
+        sync = device_sync(device)
+        for backbone in backbones:
+            cfg = carl.Config(task="CarRun", device=device, batch_size=batch, seed=0, backbone=backbone)
+            run = carl.build_run(cfg, data)
+            sample = lambda: run.buffer.sample(batch)  # noqa: E731
 
-                    def theirs():
-                        reference(sample())
-                        sync()
+            def ours():
+                run.learner.update(sample)
+                sync()
 
-                    rate, ref_rate, ratio = measure_pair(ours, theirs, 2 * seconds)
-                    gflops = rate * update_gflop(batch, task.obs_dim, task.act_dim, cfg.hidden, backbone)
-                    lines.append(f"| {device} | {thread_count if device == 'cpu' else '-'} | {batch} | {backbone} | "
-                                 f"{rate:.1f} | {ref_rate:.1f} | {ratio:.2f}x | {gflops:.1f} | {peak:.1f} | "
-                                 f"{100 * gflops / peak:.0f}% |")
-                    print(lines[-1], flush=True)
+            relabel = reference_relabel_fn(cfg, task.obs_dim, task.act_dim, run.learner.penalty_size,
+                                           run.learner.budget, run.learner.cost_critic.q_max)
+            reference = REFERENCE_UPDATES[backbone](cfg, task.obs_dim, task.act_dim, relabel)
+
+            def theirs():
+                reference(sample())
+                sync()
+
+            rate, ref_rate, ratio = measure_pair(ours, theirs, 2 * seconds)
+            gflops = rate * update_gflop(batch, task.obs_dim, task.act_dim, cfg.hidden, backbone)
+            lines.append(f"| {device} | {thread_column} | {batch} | {backbone} | {rate:.1f} | {ref_rate:.1f} | "
+                         f"{ratio:.2f}x | {gflops:.1f} | {peak:.1f} | {100 * gflops / peak:.0f}% |")
+            print(lines[-1], flush=True)
     return "\n".join(lines)
 
 
@@ -293,8 +306,6 @@ def method_speed(methods: list[str], seconds: float, batches: list[int], threads
     """Updates/s of each method's own update (what one run of it does between evaluations) on CarRun's shapes,
     and what that makes of the updates of a cpu-preset run (15k) and of a paper-budget one (200k), evaluations
     not counted. A method whose library does not import gets a row that says so."""
-    import torch
-
     import osrl_baselines
     import sweep
 
@@ -303,21 +314,18 @@ def method_speed(methods: list[str], seconds: float, batches: list[int], threads
              "|---|---|---|---|---|---|---|"]
     for method in methods:
         script, options, _ = sweep.METHODS[method]
-        missing = script == "osrl_baselines.py" and osrl_baselines.osrl_missing(options[-1])
+        missing = script == "osrl_baselines.py" and osrl_baselines.osrl_missing(osrl_baselines.chosen_method(options))
         if missing:
             lines.append(f"| {method} | {missing} | | | | | |")
             continue
-        for device in devices:
-            for thread_count in (threads if device == "cpu" else [torch.get_num_threads()]):
-                torch.set_num_threads(thread_count)
-                for batch in batches:
-                    run = method_run(method, batch, device, data)
-                    sample = lambda: run.buffer.sample(batch)  # noqa: E731
-                    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-                    rate = measure_rate(lambda: (run.learner.update(sample), sync()), seconds, warmup=3)
-                    lines.append(f"| {method} | {device} | {thread_count if device == 'cpu' else '-'} | {batch} | "
-                                 f"{rate:.1f} | {15_000 / rate / 60:.3g} | {200_000 / rate / 3600:.3g} |")
-                    print(lines[-1], flush=True)
+        for device, thread_column, batch in timing_cells(devices, threads, batches):
+            run = method_run(method, batch, device, data)
+            sample = lambda: run.buffer.sample(batch)  # noqa: E731
+            sync = device_sync(device)
+            rate = measure_rate(lambda: (run.learner.update(sample), sync()), seconds, warmup=3)
+            lines.append(f"| {method} | {device} | {thread_column} | {batch} | {rate:.1f} | "
+                         f"{15_000 / rate / 60:.3g} | {200_000 / rate / 3600:.3g} |")
+            print(lines[-1], flush=True)
     return "\n".join(lines)
 
 
@@ -327,7 +335,7 @@ def matmul_peak(batch: int, hidden: int, device: str) -> float:
 
     a = torch.randn(batch, hidden, device=device)
     b = torch.randn(hidden, hidden, device=device)
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    sync = device_sync(device)
 
     def step():
         for _ in range(10):
