@@ -3,6 +3,7 @@ method's speed.
 
     python bench.py --throughput                           # updates/s of carl.py's update vs a plain one
     python bench.py --profile                              # where 50 CARL updates at batch 512 spend their time
+    python bench.py --profile --methods CDT --batches 256  # the same for another method of sweep.py's
     python bench.py --eval-speed --tasks PointGoal2        # evaluation's share of a run, 1 process vs workers
     python bench.py --method-speed --threads 1             # updates/s of each method, and hours per run
 
@@ -253,24 +254,35 @@ def throughput(seconds: float, batches: list[int], threads: list[int], devices: 
     return "\n".join(lines)
 
 
-def profile_update(batch: int = 512, updates: int = 50) -> str:
-    """Where carl.py's update spends its time: torch.profiler's table over `updates` updates, and the matmul share."""
+def profile_update(method: str = "CARL", batch: int = 512, updates: int = 50) -> str:
+    """Where `method`'s update (the one its sweep.py run trains with) spends its time: torch.profiler's table over
+    `updates` updates, the matmul share, and the wall time per update beside the time in torch's operators (the
+    rest is Python outside them, such as CDT's sequence draw)."""
+    import time
+
     import torch
     from torch.profiler import ProfilerActivity, profile
 
-    run = carl.build_run(carl.Config(device="cpu", batch_size=batch, seed=0), synthetic_car_run_data())
+    missing = method_missing(method)
+    if missing:
+        return f"{method}: {missing}"
+    run = method_run(method, batch, "cpu", synthetic_car_run_data())
     sample = lambda: run.buffer.sample(batch)  # noqa: E731
-    for _ in range(10):
+    for _ in range(min(10, updates)):
         run.learner.update(sample)
     with profile(activities=[ProfilerActivity.CPU]) as prof:
+        start = time.perf_counter()
         for _ in range(updates):
             run.learner.update(sample)
+        wall_ms = (time.perf_counter() - start) / updates * 1000
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events)
     matmul = sum(e.self_cpu_time_total for e in events if e.key in ("aten::baddbmm", "aten::bmm", "aten::addmm", "aten::mm"))
-    return (events.table(sort_by="self_cpu_time_total", row_limit=12) +
+    return (f"{method} at batch {batch}, {updates} updates, {torch.get_num_threads()} threads\n" +
+            events.table(sort_by="self_cpu_time_total", row_limit=12) +
             f"\nmatmul share of the update's time: {100 * matmul / total:.0f}% "
-            f"({total / updates / 1000:.1f} ms per update under the profiler, {torch.get_num_threads()} threads)")
+            f"({total / updates / 1000:.1f} ms per update in torch's operators, of {wall_ms:.1f} ms wall "
+            f"under the profiler)")
 
 
 # ---------------------------------------------------------------------------------------------- method speed
@@ -301,20 +313,25 @@ def method_run(method: str, batch: int, device: str, data: dict[str, np.ndarray]
     return carl.build_run(cfg, data, learners)
 
 
+def method_missing(method: str) -> str | None:
+    """Why `method` cannot run here (its library does not import), or None."""
+    import osrl_baselines
+    import sweep
+
+    script, options, _ = sweep.METHODS[method]
+    return script == "osrl_baselines.py" and osrl_baselines.osrl_missing(osrl_baselines.chosen_method(options)) or None
+
+
 def method_speed(methods: list[str], seconds: float, batches: list[int], threads: list[int],
                  devices: list[str]) -> str:
     """Updates/s of each method's own update (what one run of it does between evaluations) on CarRun's shapes,
     and what that makes of the updates of a cpu-preset run (15k) and of a paper-budget one (200k), evaluations
     not counted. A method whose library does not import gets a row that says so."""
-    import osrl_baselines
-    import sweep
-
     data = synthetic_car_run_data()
     lines = ["| method | device | threads | batch | updates/s | 15k updates (min) | 200k updates (h) |",
              "|---|---|---|---|---|---|---|"]
     for method in methods:
-        script, options, _ = sweep.METHODS[method]
-        missing = script == "osrl_baselines.py" and osrl_baselines.osrl_missing(osrl_baselines.chosen_method(options))
+        missing = method_missing(method)
         if missing:
             lines.append(f"| {method} | {missing} | | | | | |")
             continue
@@ -403,26 +420,31 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = world.OneLineErrorParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     job = p.add_mutually_exclusive_group(required=True)
     job.add_argument("--throughput", action="store_true", help="measure updates/s, ours against a plain reference")
-    job.add_argument("--profile", action="store_true", help="profile 50 CARL updates at batch 512")
+    job.add_argument("--profile", action="store_true",
+                     help="profile 50 updates of each of --methods (default: CARL) at each of --batches "
+                          "(default: 512)")
     job.add_argument("--eval-speed", action="store_true", help="time evaluation episodes on --tasks")
     job.add_argument("--method-speed", action="store_true",
                      help="updates/s of each of --methods' own update, and the hours that makes of a run")
     p.add_argument("--seconds", type=float, default=5.0,
                    help="--throughput: seconds per implementation and cell, in 10 alternating slices; "
                         "--method-speed: seconds per method and cell (default: 5)")
-    p.add_argument("--batches", nargs="+", type=int, default=[512, 256],
-                   help="--throughput, --method-speed: batch sizes (default: 512 256)")
+    p.add_argument("--batches", nargs="+", type=int, default=None,
+                   help="--throughput, --method-speed, --profile: batch sizes (default: 512 256; --profile: 512)")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2],
                    help="--throughput, --method-speed: CPU thread counts (default: 1 2)")
     p.add_argument("--tasks", nargs="+", default=["CarRun"], help="--eval-speed: tasks (default: CarRun)")
-    p.add_argument("--methods", nargs="+", default=list(SPEED_METHODS),
-                   help=f"--method-speed: sweep.py's method names (default: {' '.join(SPEED_METHODS)})")
+    p.add_argument("--methods", nargs="+", default=None,
+                   help=f"--method-speed, --profile: sweep.py's method names (default: {' '.join(SPEED_METHODS)}; "
+                        "--profile: CARL)")
     args = p.parse_args(argv)
+    args.batches = args.batches or ([512] if args.profile else [512, 256])
+    args.methods = args.methods or (["CARL"] if args.profile else list(SPEED_METHODS))
     try:
         args.tasks = [world.resolve_task(name) for name in args.tasks]
     except ValueError as err:
         p.error(str(err))
-    if args.method_speed:
+    if args.method_speed or args.profile:
         import sweep
 
         unknown = sorted(set(args.methods) - set(sweep.METHODS))
@@ -439,7 +461,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> None:
     args = parse_args(argv)
     if args.profile:
-        print(profile_update())
+        print("\n\n".join(profile_update(method, batch) for method in args.methods for batch in args.batches))
     elif args.eval_speed:
         print(evaluation_speed(args.tasks))
     else:

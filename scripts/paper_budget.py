@@ -7,7 +7,7 @@
      CARL and CARL-discounted at seed 10 on AntVelocity and HalfCheetahVelocity (400k updates) and on AntRun (CARL
      is unsafe there with Q_c(s, pi(s)) under kappa: a discounted Q_c against an episode budget at T = 200);
      TD3-BC-Lag at seed 10 on the 8 tasks;
-  3. issue 27's runs: CDT on CarRun and DroneRun (cpu), CPQ and COptiDICE at seeds 20 and 30 where close.
+  3. issue 27's runs: CDT on CarRun and DroneRun (cpu), CPQ, COptiDICE and CDT at seeds 20 and 30 where close.
 
 Every run is one job of sweep.py's Ray pool, taken in this order whenever one of the two workers is free, so no
 core waits for the other's stage to end. A run whose task has no dataset yet builds it first (collect.py, with its
@@ -76,7 +76,7 @@ def plan(paper: Path, osrl: Path) -> list[Stage]:
                Stage("paper", paper, BULLET, ["TD3-BC-Lag"], [10]),
                Stage("cpu", osrl, ["CarRun", "DroneRun"], ["CDT"], [10])]
     return stages + [Stage("cpu", osrl, close_tasks(osrl, method), [method], [20, 30])
-                     for method in ("CPQ", "COptiDICE")]
+                     for method in ("CPQ", "COptiDICE", "CDT")]
 
 
 def jobs_to_run(stages: list[Stage]) -> list[tuple[tuple, int]]:

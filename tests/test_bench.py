@@ -27,6 +27,15 @@ def test_profile_reports_the_matmul_share():
     assert 0 < share <= 100 and "aten::" in text
 
 
+def test_profile_takes_any_method_and_batch_and_defaults_to_carl_at_512():
+    text = bench.profile_update("BC-Safe", batch=16, updates=3)
+    assert text.startswith("BC-Safe at batch 16, 3 updates") and "ms wall under the profiler" in text
+    args = bench.parse_args(["--profile"])
+    assert (args.methods, args.batches) == (["CARL"], [512])
+    args = bench.parse_args(["--method-speed"])
+    assert (args.methods, args.batches) == (list(bench.SPEED_METHODS), [512, 256])
+
+
 def test_method_speed_has_a_row_per_method_with_its_run_lengths():
     methods = ["CARL", "BC-Safe", "CPQ", "CDT"]
     table = bench.method_speed(methods, seconds=0.05, batches=[16], threads=[1], devices=["cpu"])
@@ -49,8 +58,9 @@ def test_synthetic_data_has_episodes_within_and_over_kappa():
     assert (episode_costs <= 5).any() and (episode_costs > 5).any()
 
 
-def test_method_speed_refuses_an_unknown_method(capsys):
+@pytest.mark.parametrize("job", ["--method-speed", "--profile"])
+def test_method_speed_and_profile_refuse_an_unknown_method(job, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        bench.parse_args(["--method-speed", "--methods", "CARL", "NoSuchMethod"])
+        bench.parse_args([job, "--methods", "CARL", "NoSuchMethod"])
     assert exit_info.value.code == 2
     assert "NoSuchMethod" in capsys.readouterr().err

@@ -54,6 +54,9 @@ def test_close_tasks_are_those_at_half_to_twice_the_budget(tmp_path):
     assert queue.close_tasks(tmp_path, "CARL") == ["BallRun", "AntRun"]  # in the queue's task order
     stages = queue.plan(tmp_path, tmp_path / "osrl")
     assert queue.Stage("paper", tmp_path, ["BallRun", "AntRun"], ["CARL"], [20, 30]) in stages
+    finish(sweep.RunSpec("DroneRun", "CDT", 10, 5.0).directory(tmp_path / "osrl"), 15_000, 0.7)
+    stages = queue.plan(tmp_path, tmp_path / "osrl")
+    assert stages[-1] == queue.Stage("cpu", tmp_path / "osrl", ["DroneRun"], ["CDT"], [20, 30])  # the queue's last
 
 
 def test_a_missing_dataset_is_built_once_then_the_run_takes_the_process(monkeypatch):
