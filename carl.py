@@ -835,11 +835,13 @@ def option_error(args: argparse.Namespace) -> str | None:
 
 def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
                description: str = "CARL (Constraint-aware Reward Relabeling) on TD3-BC or IQL for offline safe RL.",
-               ) -> argparse.Namespace:
+               unused: tuple[str, ...] = ()) -> argparse.Namespace:
+    """The options; those of Config's fields in `unused` (which the learners ignore) are left out of --help and
+    refused when given a value other than their default."""
     p = OneLineErrorParser(description=description, formatter_class=DefaultsFormatter)
     if len(learners) > 1:
         p.add_argument("--method", choices=list(learners), default=next(iter(learners)), help="which learner")
-    add_dataclass_options(p, Config, tasks=", ".join(TASKS))
+    add_dataclass_options(p, Config, hidden=unused, tasks=", ".join(TASKS))
     p.add_argument("--resume", metavar="DIR",
                    help="continue the run in DIR from its checkpoint with its saved settings (--steps may "
                         "extend it; --device and --threads are this command's)")
@@ -850,6 +852,9 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
         args.task = resolve_task(args.task)  # DSRL's names become the short one (config.json keeps that)
     except ValueError as err:
         p.error(str(err))
+    for name in unused:
+        if getattr(args, name) != p.get_default(name):
+            p.error(f"--{name.replace('_', '-')} is carl.py's; {p.prog}'s methods do not use it")
     if error := option_error(args):
         p.error(error)
     if args.eval_only and not args.checkpoint:
@@ -895,9 +900,9 @@ def default_out(cfg: Config) -> Path:
 
 
 def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
-         description: str | None = None) -> None:
+         description: str | None = None, unused: tuple[str, ...] = ()) -> None:
     """The command line. baselines.py calls it with its own learners (then --method picks one)."""
-    args = parse_args(argv, learners, *([description] if description else []))
+    args = parse_args(argv, learners, *([description] if description else []), unused=unused)
     if args.eval_only:
         return eval_only(args)
     if args.resume:

@@ -23,7 +23,7 @@ import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 import h5py
 import numpy as np
@@ -443,14 +443,17 @@ def update_lagrange(lagrange: float, mean_cost: float, limit: float, lr: float, 
     return float(min(max(lagrange + lr * (mean_cost - limit), 0.0), cap))
 
 
-def add_dataclass_options(parser: argparse.ArgumentParser, fields_of: type, **help_format) -> None:
+def add_dataclass_options(parser: argparse.ArgumentParser, fields_of: type, hidden: Iterable[str] = (),
+                          **help_format) -> None:
     """One option per field of the dataclass: --field-name, its type from the annotation, its help text from
-    the field's metadata["help"] (formatted with `help_format`); metadata cli=False leaves a field out."""
+    the field's metadata["help"] (formatted with `help_format`); metadata cli=False leaves a field out, and the
+    fields in `hidden` are left out of --help."""
     for f in dataclasses.fields(fields_of):
         extra = {k: v for k, v in f.metadata.items() if k not in ("help", "cli")}
         if not f.metadata.get("cli", True):
             continue
         flag, text = "--" + f.name.replace("_", "-"), f.metadata["help"].format(**help_format)
+        text = argparse.SUPPRESS if f.name in hidden else text
         kind = f.type.split(" |")[0] if isinstance(f.type, str) else f.type.__name__
         if kind == "bool":
             action = "store_true" if f.default is False else argparse.BooleanOptionalAction

@@ -14,8 +14,8 @@ checkpoints and --resume). What follows OSRL rather than carl.py:
   * hyperparameters: OSRL's per-task configs (OSRL_CONFIGS below); the update count and batch size are carl.py's
     --steps and --batch-size; --hidden sets the widths (OSRL's at the default 256, all scaled by --hidden/256);
     --cost-limit is the kappa of OSRL's per-step threshold kappa (1 - gamma^T) / ((1 - gamma) T); --gamma and
-    --tau are passed on (their defaults are OSRL's); --lr, --alpha and the other TD3-BC/IQL/CARL options do not
-    apply (OSRL's learning rates are used); --eval-only is carl.py's alone;
+    --tau are passed on (their defaults are OSRL's); --lr, --alpha and the other TD3-BC/IQL/CARL options are
+    refused (OSRL's learning rates are used; CARL_ONLY_OPTIONS); --eval-only is carl.py's alone;
   * the networks see raw observations, as in OSRL's scripts (the policy undoes carl.py's normalization);
   * rewards and costs are multiplied by the config's reward_scale and cost_scale (0.1 and 1), as OSRL's
     datasets do; an episode ends at a terminal or a timeout (OSRL's `done`; carl.py bootstraps through timeouts).
@@ -77,6 +77,10 @@ OSRL_CONFIGS = {
 }
 TRAINER_KEYS = {"actor_lr", "critic_lr", "alpha_lr", "vae_lr", "scalar_lr", "learning_rate", "betas", "weight_decay",
                 "clip_grad", "lr_warmup_steps", "loss_cost_weight", "loss_state_weight", "cost_reverse", "no_entropy"}
+# carl.py's options that no OSRL method reads: refused, and left out of --help
+CARL_ONLY_OPTIONS = ("penalty", "threshold", "cost_updates", "backbone_updates", "hard_filter", "no_cost",
+                     "fqe_bound", "cost_layer_norm", "backbone", "lr", "alpha", "policy_noise", "noise_clip",
+                     "policy_delay", "expectile", "beta", "max_exp_advantage")
 SCALED_WIDTHS = ("vae_hidden_sizes", "embedding_dim")  # scaled by --hidden/256 like the MLPs' widths
 # CDT's SequenceDataset settings (cdt_configs.py's defaults, as train_cdt.py passes them) and its per-task ones:
 # the first of target_returns (the reward target of its lowest cost target; the cost target is --cost-limit), and
@@ -495,7 +499,7 @@ def main(argv: list[str] | None = None) -> None:
         missing = osrl_missing(chosen_method(argv))
         if missing:  # before any data is built or loaded
             world.fail(missing)
-    carl.main(argv, learners=OSRL_LEARNERS, description=__doc__)
+    carl.main(argv, learners=OSRL_LEARNERS, description=__doc__, unused=CARL_ONLY_OPTIONS)
 
 
 if __name__ == "__main__":

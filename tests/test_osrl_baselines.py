@@ -89,6 +89,21 @@ def test_wandb_stand_in_is_gone_after_the_import():
     assert sys.modules["fsrl.utils.logger.wandb_logger"].wandb.__doc__.startswith("osrl_baselines.py's stand-in")
 
 
+@pytest.mark.parametrize("option", [["--hard-filter"], ["--lr", "1e-3"], ["--backbone-updates", "2"],
+                                    ["--no-fqe-bound"]])
+def test_carl_only_options_are_refused_and_left_out_of_help(option, capsys):
+    parse = lambda argv: carl.parse_args(argv, osrl_baselines.OSRL_LEARNERS,  # noqa: E731
+                                         unused=osrl_baselines.CARL_ONLY_OPTIONS)
+    with pytest.raises(SystemExit) as exit_info:
+        parse(["--method", "cpq", *option])
+    flag = option[0].replace("--no-", "--")
+    assert exit_info.value.code == 2 and f"{flag} is carl.py's" in capsys.readouterr().err
+    assert parse(["--method", "cpq", "--gamma", "0.95", "--hidden", "64"]).gamma == 0.95  # these OSRL does read
+    with pytest.raises(SystemExit):
+        parse(["--help"])
+    assert flag not in capsys.readouterr().out.split("options:")[1]
+
+
 # ---------------------------------------------------------------------------------------------- training
 @pytest.mark.parametrize("method", TRANSITION_METHODS)
 def test_trains_evaluates_and_resumes_exactly(method, dataset, tmp_path):
