@@ -3,7 +3,8 @@
     python baselines.py --method bc-safe --task CarRun      # behaviour cloning on episodes with cost <= kappa
     python baselines.py --method lagrangian --task CarRun   # TD3-BC with a Lagrange multiplier on Q_c
 
-Every other option is carl.py's. Plain TD3-BC that ignores cost is `python carl.py --no-cost`.
+Every other option is carl.py's, but those of CARL's relabel and of IQL, which neither baseline reads, are refused
+(CARL_ONLY_OPTIONS). Plain TD3-BC that ignores cost is `python carl.py --no-cost`.
 Resume a baseline run with `python baselines.py --resume DIR`.
 """
 from __future__ import annotations
@@ -118,10 +119,13 @@ def make_lagrangian(cfg, task, data, device, generator):
 
 
 BASELINES = {"bc-safe": make_bc_safe, "lagrangian": make_lagrangian}
+# carl.py's options that neither baseline reads: refused, and left out of --help
+CARL_ONLY_OPTIONS = ("penalty", "cost_updates", "backbone_updates", "hard_filter", "no_cost", "backbone",
+                     "expectile", "beta", "max_exp_advantage")
 
 
 def main(argv: list[str] | None = None) -> None:
-    carl.main(argv, learners=BASELINES, description=__doc__)
+    carl.main(argv, learners=BASELINES, description=__doc__, unused=CARL_ONLY_OPTIONS)
 
 
 if __name__ == "__main__":

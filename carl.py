@@ -854,7 +854,7 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
         p.error(str(err))
     for name in unused:
         if getattr(args, name) != p.get_default(name):
-            p.error(f"--{name.replace('_', '-')} is carl.py's; {p.prog}'s methods do not use it")
+            p.error(f"--{name.replace('_', '-')} is carl.py's; {', '.join(learners)} do not read it")
     if error := option_error(args):
         p.error(error)
     if args.eval_only and not args.checkpoint:

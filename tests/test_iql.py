@@ -243,10 +243,13 @@ def test_plain_iql_and_carl_options_run(dataset, tmp_path, capsys):
     assert json.loads((tmp_path / "options" / "eval.json").read_text())["steps"] == 30
 
 
-def test_baselines_refuse_another_backbone(dataset, tmp_path, capsys):
+@pytest.mark.parametrize("option", [IQL, ["--hard-filter"], ["--backbone-updates", "2"], ["--expectile", "0.9"]])
+@pytest.mark.parametrize("method", ["lagrangian", "bc-safe"])
+def test_baselines_refuse_another_backbone_and_carls_own_options(method, option, dataset, tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
-        baselines.main(["--method", "lagrangian", *IQL, "--dataset", str(dataset), "--out", str(tmp_path / "r")])
-    assert stop.value.code == 2 and "--backbone iql" in capsys.readouterr().err
+        baselines.main(["--method", method, *option, "--dataset", str(dataset), "--out", str(tmp_path / "r")])
+    assert stop.value.code == 2 and f"{option[0]} is carl.py's; bc-safe, lagrangian do not read it" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
 
 
 # ---------------------------------------------------------------------------------------------- bench.py
