@@ -319,7 +319,9 @@ def method_missing(method: str) -> str | None:
     import sweep
 
     script, options, _ = sweep.METHODS[method]
-    return script == "osrl_baselines.py" and osrl_baselines.osrl_missing(osrl_baselines.chosen_method(options)) or None
+    if script != "osrl_baselines.py":
+        return None
+    return osrl_baselines.osrl_missing(osrl_baselines.chosen_method(options))
 
 
 def method_speed(methods: list[str], seconds: float, batches: list[int], threads: list[int],
