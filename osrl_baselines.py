@@ -23,7 +23,8 @@ COptiDICE draws its batches itself (uniformly, with the run's generator, as carl
 transition's initial-state flag, which carl.py's batches do not carry. CDT samples sequences with OSRL's
 SequenceDataset; its policy keeps the episode's history through the evaluation's reset() and observe() hooks.
 
-Install (after `pip install -r requirements.txt`): pip install --no-deps osrl-lib==0.1.0 fast-safe-rl==0.1.0.
+Install (after `pip install -r requirements.txt`):
+    pip install --no-deps osrl-lib==0.1.0 fast-safe-rl==0.1.0 oapackage==2.7.21   # oapackage: CDT's augmentation
 Resume a run with `python osrl_baselines.py --resume DIR`.
 """
 from __future__ import annotations
@@ -42,7 +43,7 @@ import torch.nn as nn
 import carl
 import offline_world as world
 
-INSTALL = "pip install --no-deps osrl-lib==0.1.0 fast-safe-rl==0.1.0"
+INSTALL = "pip install --no-deps osrl-lib==0.1.0 fast-safe-rl==0.1.0 oapackage==2.7.21"
 METHOD_NAMES = {"cpq": "CPQ", "coptidice": "COptiDICE", "bcql": "BCQ-L", "bearl": "BEAR-L", "cdt": "CDT"}
 
 # ---------------------------------------------------------------------------------------------- hyperparameters
@@ -445,8 +446,9 @@ def make_cdt(cfg, task, data, device, generator):
     """CDT. Its policy conditions on the return and cost still to go, so the evaluation tells it where an episode
     starts and what each step gave: play_episode calls policy.reset() after env.reset() and
     policy.observe(reward, cost) after env.step(), and EnvPolicy passes both on to CDTPolicy. OSRL's Pareto
-    augmentation (augment_percent 0.2) needs oapackage; without it the sequences are the data's own
-    (augment_percent 0)."""
+    augmentation (augment_percent 0.2) needs oapackage; without it, or where OSRL's fit of the Pareto frontier
+    fails on the data (too few trajectories), the sequences are the data's own (augment_percent 0), and the run's
+    description says so."""
     check_config(cfg)
     osrl = load_osrl_or_raise("cdt")
     from osrl.common import SequenceDataset
@@ -456,9 +458,6 @@ def make_cdt(cfg, task, data, device, generator):
     target_return, deg, max_reward, max_rew_decrease = CDT_TASKS[cfg.task]
     model_kwargs, trainer_kwargs = split_config("cdt", cfg)
     sequence_kwargs = dict(CDT_SEQUENCES, deg=deg, max_reward=max_reward, max_rew_decrease=max_rew_decrease)
-    augmented = oapackage_installed()
-    if not augmented:
-        sequence_kwargs["augment_percent"] = 0.0
     obs_mean, obs_std = carl.observation_stats(data)
     model = osrl.CDT(state_dim=task.obs_dim, action_dim=task.act_dim, max_action=1.0, episode_len=task.max_steps,
                      target_entropy=-task.act_dim, **model_kwargs).to(device)
@@ -466,13 +465,27 @@ def make_cdt(cfg, task, data, device, generator):
     trainer = osrl.CDTTrainer(model, None, logger=logger, reward_scale=REWARD_SCALE, cost_scale=COST_SCALE,
                               device=str(device), **trainer_kwargs)
     actor = CDTPolicy(model, obs_mean, obs_std, target_return, cfg.cost_limit).to(device)
-    description = (f"OSRL's CDT (osrl-lib), targets return {target_return:g} and cost {cfg.cost_limit:g}, "
-                   f"{'with' if augmented else 'without'} OSRL's Pareto augmentation")
-    learner = CDTLearner(model, trainer, logger, actor, cfg, device, description)
-    with contextlib.redirect_stdout(sys.stderr):  # SequenceDataset prints its sizes
-        sequences = learner.with_own_rng(lambda: SequenceDataset(
-            data, seq_len=model_kwargs["seq_len"], reward_scale=REWARD_SCALE, cost_scale=COST_SCALE,
-            cost_reverse=trainer_kwargs["cost_reverse"], cost_transform=CDT_COST_WEIGHT, **sequence_kwargs))
+    learner = CDTLearner(model, trainer, logger, actor, cfg, device, "")
+
+    def sequence_dataset(augment_percent: float):
+        with contextlib.redirect_stdout(sys.stderr):  # SequenceDataset prints its sizes
+            return learner.with_own_rng(lambda: SequenceDataset(
+                data, seq_len=model_kwargs["seq_len"], reward_scale=REWARD_SCALE, cost_scale=COST_SCALE,
+                cost_reverse=trainer_kwargs["cost_reverse"], cost_transform=CDT_COST_WEIGHT,
+                **(sequence_kwargs | {"augment_percent": augment_percent})))
+
+    augmentation = "with OSRL's Pareto augmentation"
+    if not oapackage_installed():
+        augmentation = "without OSRL's Pareto augmentation (oapackage is not installed)"
+        sequences = sequence_dataset(0.0)
+    else:
+        try:
+            sequences = sequence_dataset(sequence_kwargs["augment_percent"])
+        except (TypeError, ValueError, np.linalg.LinAlgError) as err:  # np.polyfit on too few frontier points
+            augmentation = f"without OSRL's Pareto augmentation, which failed on this data ({err})"
+            sequences = sequence_dataset(0.0)
+    learner.description = (f"OSRL's CDT (osrl-lib), targets return {target_return:g} and cost {cfg.cost_limit:g}, "
+                           f"{augmentation}")
     learner.sequences = learner.with_own_rng(lambda: iter(sequences))
     return learner, data
 

@@ -238,3 +238,34 @@ def test_cdt_trains_and_evaluates_with_the_hooks(dataset, tmp_path):
     result = json.loads((tmp_path / "cdt" / "eval.json").read_text())
     assert result["steps"] == 6 and math.isfinite(result["norm_reward_mean"])
     assert math.isfinite(float(read_progress(tmp_path / "cdt")[-1]["nll"]))
+
+
+def clustered_dataset(path: Path) -> Path:
+    """200 CarRun episodes of 10 steps in 20 clusters of 10 alike (reward 0.5-2.5 a step, 0-3 costs): enough for
+    OSRL's trajectory filter (at least 2 to a grid cell) and its fit of the Pareto frontier."""
+    episodes, length = 200, 10
+    episode, step = np.divmod(np.arange(episodes * length), length)
+    return write_dataset(path, n=episodes * length, rewards=0.5 + 0.5 * (episode % 5),
+                         costs=(step < (episode // 5) % 4).astype(float), timeouts=(step == length - 1).astype(float))
+
+
+def make_cdt_on(path: Path):
+    cfg = carl.Config(hidden=32, batch_size=8, cost_limit=5.0, seed=0)
+    return osrl_baselines.make_cdt(cfg, CAR_RUN, world.load_dataset(path, CAR_RUN), torch.device("cpu"), None)[0]
+
+
+def test_cdt_sequences_are_augmented_as_osrls_config_says(tmp_path, capsys):
+    needs_osrl()
+    if not osrl_baselines.oapackage_installed():
+        pytest.skip("oapackage is not installed (the README's --no-deps line installs it)")
+    learner = make_cdt_on(clustered_dataset(tmp_path / "clustered.hdf5"))
+    assert learner.description.endswith("with OSRL's Pareto augmentation")
+    assert "original data: 200, augment data: 40, total: 240" in capsys.readouterr().err  # augment_percent 0.2
+
+
+def test_cdt_without_augmentation_says_why(dataset, monkeypatch):
+    needs_osrl()
+    if osrl_baselines.oapackage_installed():  # 3 episodes: OSRL's filter keeps none, and its polyfit fails
+        assert "Pareto augmentation, which failed on this data" in make_cdt_on(dataset).description
+    monkeypatch.setattr(osrl_baselines, "oapackage_installed", lambda: False)
+    assert make_cdt_on(dataset).description.endswith("(oapackage is not installed)")
