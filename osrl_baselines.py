@@ -402,12 +402,14 @@ class CDTLearner:
 
     extra_metrics = EXTRA_METRICS["cdt"]
 
-    def __init__(self, model, trainer, logger, actor, cfg: carl.Config, device, description: str):
+    def __init__(self, model, trainer, logger, actor, cfg: carl.Config, device):
         self.model, self.trainer, self.logger, self.actor, self.device = model, trainer, logger, actor, device
-        self.description, self.batch_size = description, cfg.batch_size
+        self.batch_size = cfg.batch_size
         self.np_state = np.random.RandomState(cfg.seed).get_state()
         self.py_state = random.Random(cfg.seed).getstate()
-        self.sequences = None  # an iterator over OSRL's SequenceDataset, set by make_cdt
+        # set by make_cdt, once the sequences are drawn with this learner's RNGs: an iterator over OSRL's
+        # SequenceDataset, and the description, which says whether they are augmented
+        self.sequences, self.description = None, ""
 
     def with_own_rng(self, draw):
         outer = np.random.get_state(), random.getstate()
@@ -465,7 +467,7 @@ def make_cdt(cfg, task, data, device, generator):
     trainer = osrl.CDTTrainer(model, None, logger=logger, reward_scale=REWARD_SCALE, cost_scale=COST_SCALE,
                               device=str(device), **trainer_kwargs)
     actor = CDTPolicy(model, obs_mean, obs_std, target_return, cfg.cost_limit).to(device)
-    learner = CDTLearner(model, trainer, logger, actor, cfg, device, "")
+    learner = CDTLearner(model, trainer, logger, actor, cfg, device)
 
     def sequence_dataset(augment_percent: float):
         with contextlib.redirect_stdout(sys.stderr):  # SequenceDataset prints its sizes
