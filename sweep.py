@@ -518,7 +518,7 @@ def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: P
     (root / "safety.md").write_text(safety_table(rows, task_data_summaries(rows)))
     if short is not None:
         unsafe_evals = {(task, method): unsafe_evaluations(root, task, method)
-                        for task in world.TASKS for method in ("CARL", "BC-Safe")}
+                        for task in world.TASKS for method in ("CARL", *BUDGET_METHODS)}
         (root / "budget.md").write_text(budget_table(rows, read_results(short), unsafe_evals))
     plot_all(root, local)
     plot_cost_over_training(root)
@@ -581,22 +581,26 @@ def cell(runs: list[dict]) -> str:
     return f"{verdict} {reward:.2f} / {cost:.2f} ({len(runs)} seed{'s' * (len(runs) > 1)})"
 
 
+BUDGET_METHODS = ("CARL-discounted", "BC-Safe", "TD3-BC-Lag")  # the budget table's columns after CARL's
+
+
 def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tuple, str] | None = None) -> str:
     """Issue 25's table in the paper's Table 1 layout: per task, CARL at this sweep's budget beside its verdict
-    at the short budget of `short_rows` (did the budget change it? on the same dataset file, by sha256?), and
-    BC-Safe and TD3-BC-Lag at this budget; for CARL and BC-Safe, `unsafe_evals[task, method]` says how many of
-    their evaluations during training were unsafe (unsafe_evaluations).
+    at the short budget of `short_rows` (did the budget change it? on the same dataset file, by sha256?), then the
+    BUDGET_METHODS at this budget; beside each method at this budget, `unsafe_evals[task, method]` says how many
+    of its evaluations during training were unsafe (unsafe_evaluations).
     Cells: normalized reward / normalized cost at the task's kappa, mean over seeds; † unsafe (cost > 1). The last
     line counts, per column, the tasks where it is safe of the tasks it has runs on."""
     rows, short_rows, unsafe_evals = at_default_kappa(rows), at_default_kappa(short_rows), unsafe_evals or {}
     runs = lambda source, task, method: [r for r in source if r["task"] == task and r["method"] == method]  # noqa
-    lines = ["| task | updates x batch | CARL | CARL: evaluations unsafe | CARL, short budget | verdict changed | "
-             "same data file | BC-Safe | BC-Safe: evaluations unsafe | TD3-BC-Lag |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+    header = ["task", "updates x batch", "CARL", "CARL: evaluations unsafe", "CARL, short budget", "verdict changed",
+              "same data file"]
+    header += [name for method in BUDGET_METHODS for name in (method, f"{method}: evaluations unsafe")]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     safe_on = {}  # column -> safe or not, per task with runs in that column
     for task in [name for name in world.TASKS if any(r["task"] == name for r in rows)]:
-        groups = {"CARL": runs(rows, task, "CARL"), "CARL, short budget": runs(short_rows, task, "CARL"),
-                  "BC-Safe": runs(rows, task, "BC-Safe"), "TD3-BC-Lag": runs(rows, task, "TD3-BC-Lag")}
+        groups = {"CARL": runs(rows, task, "CARL"), "CARL, short budget": runs(short_rows, task, "CARL")}
+        groups |= {method: runs(rows, task, method) for method in BUDGET_METHODS}
         safe = {column: bool(world.is_safe(np.mean([r["norm_cost"] for r in group])))
                 for column, group in groups.items() if group}
         for column, verdict in safe.items():
@@ -609,9 +613,10 @@ def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tu
                        "unsafe -> safe" if safe["CARL"] else "safe -> unsafe")
         files = [{r["dataset_sha256"] for r in group} for group in (long_carl, short_carl)]
         same = "" if not (long_carl and short_carl) else ("yes" if files[0] == files[1] else "no")
-        lines.append(f"| {task} | {budget} | {cell(long_carl)} | {unsafe_evals.get((task, 'CARL'), '')} | "
-                     f"{cell(short_carl)} | {changed} | {same} | {cell(groups['BC-Safe'])} | "
-                     f"{unsafe_evals.get((task, 'BC-Safe'), '')} | {cell(groups['TD3-BC-Lag'])} |")
+        cells = [task, budget, cell(long_carl), unsafe_evals.get((task, "CARL"), ""), cell(short_carl), changed, same]
+        for method in BUDGET_METHODS:
+            cells += [cell(groups[method]), unsafe_evals.get((task, method), "")]
+        lines.append("| " + " | ".join(cells) + " |")
     lines += ["", safe_on_line(safe_on)]
     return "\n".join(lines) + "\n"
 

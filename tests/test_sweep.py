@@ -53,17 +53,20 @@ def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
 
 def test_budget_table_sets_the_long_verdict_beside_the_short_one():
     paper = {"steps": 200_000, "batch_size": 512, "dataset_sha256": "aaa"}
-    long_rows = [row("CARL", 0.6, 0.5) | paper, row("BC-Safe", 0.4, 0.1) | paper]
+    long_rows = [row(method, reward, cost) | paper
+                 for method, reward, cost in (("CARL", 0.6, 0.5), ("BC-Safe", 0.4, 0.1), ("CARL-discounted", 0.5, 1.2))]
     short_rows = [row("CARL", 0.7, 1.6) | {"steps": 15_000, "batch_size": 256, "dataset_sha256": "aaa"}]
-    unsafe_evals = {("CarRun", "CARL"): "1 of 20, last at 30k"}
-    line = sweep.budget_table(long_rows, short_rows, unsafe_evals).splitlines()[2]
+    unsafe_evals = {("CarRun", "CARL"): "1 of 20, last at 30k", ("CarRun", "CARL-discounted"): "20 of 20"}
+    header, rule, line = sweep.budget_table(long_rows, short_rows, unsafe_evals).splitlines()[:3]
+    assert header.count("|") == rule.count("|") == line.count("|") == 14
     assert line == ("| CarRun | 200k x 512 | ✓ 0.60 / 0.50 (1 seed) | 1 of 20, last at 30k | † 0.70 / 1.60 (1 seed) | "
-                    "unsafe -> safe | yes | ✓ 0.40 / 0.10 (1 seed) |  |  |")
+                    "unsafe -> safe | yes | † 0.50 / 1.20 (1 seed) | 20 of 20 | ✓ 0.40 / 0.10 (1 seed) |  |  "
+                    "|  |")
     short_rows[0]["dataset_sha256"] = "bbb"
     assert "| unsafe -> safe | no |" in sweep.budget_table(long_rows, short_rows)
     other_task = [row("CARL", 0.2, 1.5) | paper | {"task": "BallRun"}]
     summary = sweep.budget_table(long_rows + other_task, short_rows).splitlines()[-1]
-    assert summary == "Safe on: CARL 1 of 2; CARL, short budget 0 of 1; BC-Safe 1 of 1."
+    assert summary == "Safe on: CARL 1 of 2; CARL, short budget 0 of 1; CARL-discounted 0 of 1; BC-Safe 1 of 1."
 
 
 def test_unsafe_evaluations_counts_every_seeds_unsafe_evaluations_and_the_last_one(tmp_path):
