@@ -521,7 +521,8 @@ def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: P
                         for task in world.TASKS for method in ("CARL", *BUDGET_METHODS)}
         (root / "budget.md").write_text(budget_table(rows, read_results(short), unsafe_evals))
     plot_all(root, local)
-    plot_cost_over_training(root)
+    for method in ("CARL", "CARL-discounted"):
+        plot_cost_over_training(root, method)
     return rows
 
 
