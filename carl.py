@@ -16,7 +16,6 @@ import copy
 import dataclasses
 import json
 import math
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -29,10 +28,10 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from collect import find_dataset  # DSRL's file, the project's built one, or a new build
-from offline_world import (TASKS, CostQ, DataError, DefaultsFormatter, MetricLog, OneLineErrorParser, Policy, Task,
-                           Terminated, __version__, add_dataclass_options, env_missing, fail, file_sha256, get_task,
-                           load_dataset, play_episodes, play_in_parallel, raise_terminated, resolve_task, save_atomic,
-                           score, write_json)
+from offline_world import (TASKS, CostQ, DataError, DefaultsFormatter, Interrupts, MetricLog, OneLineErrorParser,
+                           Policy, Task, Terminated, __version__, add_dataclass_options, env_missing, fail, file_sha256,
+                           get_task, load_dataset, play_episodes, play_in_parallel, resolve_task, save_atomic, score,
+                           write_json)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -686,10 +685,13 @@ class Run:
     generator: torch.Generator
     step: int = 0
     train_time: float = 0.0  # seconds spent in train() so far, across resumes
+    # MetricLog's sums and counts since its last row, as they were at the last save (a resumed row needs them)
+    unlogged: tuple[dict, dict] = field(default_factory=lambda: ({}, {}))
     warnings_shown: set[str] = field(default_factory=set)  # each training warning is shown once
 
     def checkpoint(self) -> dict:
         return {"config": dataclasses.asdict(self.cfg), "step": self.step, "train_time": self.train_time,
+                "unlogged": self.unlogged,
                 "learner": self.learner.state_dict(), "actor": self.learner.actor.state_dict(),
                 "obs_mean": self.buffer.obs_mean, "obs_std": self.buffer.obs_std,
                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
@@ -697,6 +699,7 @@ class Run:
 
     def restore(self, state: dict) -> None:
         self.step, self.train_time = state["step"], state["train_time"]
+        self.unlogged = state.get("unlogged", ({}, {}))  # not in checkpoints before 2026-12-18
         self.learner.load_state_dict(state["learner"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
@@ -748,52 +751,63 @@ def warn_if_hard_filter_stalled(run: Run, row: dict, write: Callable[[str], None
 
 
 def train(run: Run, out: Path) -> dict:
-    """The training loop: updates, periodic evaluation, logging and checkpoints; Ctrl-C and SIGTERM save first."""
+    """The training loop: updates, periodic evaluation, logging and checkpoints. Ctrl-C and SIGTERM save first,
+    and a resumed run writes what the uninterrupted one would have: they wait for an update to finish, and the
+    evaluation and log row that they cut short are done on resume."""
     from tqdm import tqdm
 
     cfg, total = run.cfg, run.cfg.steps or run.task.default_steps
-    log = MetricLog(out / "progress.csv", run.step, getattr(run.learner, "extra_metrics", ()))
+    sums = {key: value.to(run.device) if torch.is_tensor(value) else value for key, value in run.unlogged[0].items()}
+    log = MetricLog(out / "progress.csv", run.step, getattr(run.learner, "extra_metrics", ()), (sums, run.unlogged[1]))
     sample = lambda: run.buffer.sample(cfg.batch_size)  # noqa: E731
     start = time.time() - run.train_time
 
     def save() -> None:
-        run.train_time = time.time() - start
+        run.train_time, run.unlogged = time.time() - start, (log.sums, log.counts)
         save_atomic(run.checkpoint(), out / "checkpoint.pt")
 
     def due(every: int) -> bool:
         """Whether the last iteration's K updates crossed a multiple of `every` (K need not divide it)."""
         return run.step // every > (run.step - cfg.backbone_updates) // every
 
+    interrupts = Interrupts()
+
+    def report() -> None:
+        """The evaluation and the log row due at run.step (the last step's are the final ones), unless written."""
+        if not (0 < run.step < total and log.last_step < run.step and (due(cfg.log_every) or due(cfg.eval_every))):
+            return
+        evaluation = None
+        if due(cfg.eval_every):
+            evaluation = run.evaluate(seed=cfg.seed + run.step)
+            bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}", cost=f"{evaluation['norm_cost_mean']:.2f}")
+        with interrupts.deferred():  # the row written and the sums reset, or neither
+            row = log.write(run.step, time.time() - start, evaluation)
+        for warn in (warn_if_cost_critic_diverged, warn_if_hard_filter_stalled):
+            warn(run, row, lambda text: bar.write(text, file=sys.stderr))
+
     bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True,
                mininterval=0.5 if sys.stderr.isatty() else 30)
-    previous_handler = signal.signal(signal.SIGTERM, raise_terminated)
-    try:
-        while run.step < total:
-            log.add(run.learner.update(sample))
-            run.step += cfg.backbone_updates
-            bar.update(cfg.backbone_updates)
-            evaluation = None
-            if due(cfg.eval_every) and run.step < total:
-                evaluation = run.evaluate(seed=cfg.seed + run.step)
-                bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}",
-                                cost=f"{evaluation['norm_cost_mean']:.2f}")
-            if (due(cfg.log_every) or evaluation is not None) and run.step < total:
-                row = log.write(run.step, time.time() - start, evaluation)
-                for warn in (warn_if_cost_critic_diverged, warn_if_hard_filter_stalled):
-                    warn(run, row, lambda text: bar.write(text, file=sys.stderr))
-            if due(cfg.checkpoint_every):
-                save()
-    except (KeyboardInterrupt, Terminated) as stop:
-        bar.close()
-        save()
-        print(f"\ninterrupted at step {run.step}; checkpoint saved, continue with --resume {out}", file=sys.stderr)
-        raise SystemExit(143 if isinstance(stop, Terminated) else 130)
-    finally:
-        signal.signal(signal.SIGTERM, previous_handler)
+    with interrupts.installed():
+        try:
+            report()  # owed by a run stopped after its step's updates, before their row was written
+            while run.step < total:
+                with interrupts.deferred():
+                    log.add(run.learner.update(sample))
+                    run.step += cfg.backbone_updates
+                bar.update(cfg.backbone_updates)
+                report()
+                if due(cfg.checkpoint_every):
+                    save()
+        except (KeyboardInterrupt, Terminated) as stop:
+            bar.close()
+            save()
+            print(f"\ninterrupted at step {run.step}; checkpoint saved, continue with --resume {out}", file=sys.stderr)
+            raise SystemExit(143 if isinstance(stop, Terminated) else 130)
     bar.close()
     save()
     final = run.evaluate(seed=cfg.seed + 10**6)
-    log.write(run.step, time.time() - start, final)
+    if log.last_step < run.step:  # not when a finished run is resumed to be evaluated again
+        log.write(run.step, time.time() - start, final)
     return final
 
 

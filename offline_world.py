@@ -14,6 +14,7 @@ it. It needs numpy and h5py; torch only where a checkpoint is written.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import hashlib
@@ -415,6 +416,43 @@ def raise_terminated(signum, frame) -> None:
     raise Terminated
 
 
+class Interrupts:
+    """While installed, SIGINT and SIGTERM raise KeyboardInterrupt and Terminated, except inside `with
+    interrupts.deferred():`, where they are held until the block ends (a training update stopped half-way, its
+    batch drawn and one of its networks stepped, could not be resumed bit for bit). SIGINT is left alone where it
+    is ignored, as in a background job."""
+
+    def __init__(self):
+        self.deferring, self.pending = False, None
+
+    def handle(self, signum, frame) -> None:
+        stop = KeyboardInterrupt() if signum == signal.SIGINT else Terminated()
+        if not self.deferring:
+            raise stop
+        self.pending = self.pending or stop
+
+    @contextlib.contextmanager
+    def installed(self):
+        signums = [signal.SIGTERM] + [signal.SIGINT] * (signal.getsignal(signal.SIGINT) is not signal.SIG_IGN)
+        previous = {signum: signal.signal(signum, self.handle) for signum in signums}
+        try:
+            yield self
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+
+    @contextlib.contextmanager
+    def deferred(self):
+        self.deferring = True
+        try:
+            yield
+        finally:
+            self.deferring = False
+        if self.pending is not None:  # reached only when the block itself raised nothing
+            stop, self.pending = self.pending, None
+            raise stop
+
+
 class DefaultsFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     """Shows each option's default, except where there is none (None) or the help already says it."""
 
@@ -471,14 +509,19 @@ class MetricLog:
               "cost_q_above_bound", "relabeled", "norm_reward_mean", "norm_reward_std", "norm_cost_mean",
               "norm_cost_std", "return_mean", "cost_mean", "mc_cost_q", "mc_cost_return"]
 
-    def __init__(self, path: Path, resume_step: int, extra_fields: tuple[str, ...] = ()):
+    def __init__(self, path: Path, resume_step: int, extra_fields: tuple[str, ...] = (),
+                 unlogged: tuple[dict, dict] = ({}, {})):
+        """On resume, `unlogged` is what the checkpoint at resume_step saved of the sums and counts since the last
+        row: they go into the next row, unless the row at resume_step is written already (it holds them then)."""
         self.path = path
         self.fields = self.FIELDS + [name for name in extra_fields if name not in self.FIELDS]
-        self.sums: dict = {}
-        self.counts: dict[str, int] = {}  # per metric: a hard-filter step with no safe row logs no backbone loss
         rows = []
         if path.exists():  # on resume, drop rows logged after the checkpoint so no step appears twice
             rows = [r for r in csv.DictReader(path.open()) if int(r["step"]) <= resume_step]
+        self.last_step = max((int(r["step"]) for r in rows), default=-1)  # of the last row written
+        sums, counts = unlogged if self.last_step < resume_step else ({}, {})
+        self.sums: dict = dict(sums)
+        self.counts: dict[str, int] = dict(counts)  # per metric: a hard-filter step with no safe row logs no loss
         with path.open("w", newline="") as f:
             writer = csv.DictWriter(f, self.fields)
             writer.writeheader()
@@ -495,5 +538,5 @@ class MetricLog:
         row |= {key: value for key, value in (evaluation or {}).items() if key in self.fields}
         with self.path.open("a", newline="") as f:
             csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
-        self.sums, self.counts = {}, {}
+        self.sums, self.counts, self.last_step = {}, {}, step
         return row

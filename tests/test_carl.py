@@ -415,6 +415,60 @@ def test_resume_continues_with_the_same_losses(dataset, tmp_path, monkeypatch):
     assert [int(r["step"]) for r in split] == [50, 100, 150, 200]
 
 
+def stopped_and_resumed(common: list[str], out: Path, monkeypatch, method: tuple[type, str], stop) -> None:
+    """Run `common` into `out` with `method` (class, name) wrapped so that `stop(call_number)` runs before each
+    call, expect the run to exit as on Ctrl-C, then resume it unwrapped."""
+    cls, name = method
+    original, calls = getattr(cls, name), []
+
+    def wrapped(self, *args, **kwargs):
+        calls.append(1)
+        stop(len(calls))
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(cls, name, wrapped)
+    with pytest.raises(SystemExit) as exit_:
+        carl.main([*common, "--out", str(out)])
+    assert exit_.value.code == 130
+    monkeypatch.undo()
+    carl.main(["--resume", str(out)])
+
+
+def sigint_in_call(number: int):
+    """A `stop` for stopped_and_resumed: a real SIGINT at that call, as from Ctrl-C, in the middle of an update."""
+    return lambda call: call == number and signal.raise_signal(signal.SIGINT)
+
+
+def keyboard_interrupt_in_call(number: int):
+    def stop(call):
+        if call == number:
+            raise KeyboardInterrupt
+    return stop
+
+
+@pytest.mark.parametrize("method, stop, stopped_at", [
+    ((carl.CARL, "relabel"), sigint_in_call(75), 75),  # between the 75th update's FQE step and its backbone step
+    ((carl.Run, "evaluate"), keyboard_interrupt_in_call(1), 100),  # during the evaluation at step 100
+])
+def test_a_run_stopped_anywhere_resumes_to_the_same_progress_csv(dataset, tmp_path, monkeypatch, capsys, method,
+                                                                 stop, stopped_at):
+    """Ctrl-C inside an update waits for the update to finish, and the log row due next keeps the sums from before
+    the stop; Ctrl-C during an evaluation leaves it, and its log row, to the resumed run. Either way the resumed
+    run writes every row and eval.json as the uninterrupted run does."""
+    common = ["--dataset", str(dataset), "--steps", "200", "--eval-every", "100", "--checkpoint-every", "1000",
+              *SMALL]
+    carl.main([*common, "--out", str(tmp_path / "straight")])
+    capsys.readouterr()
+    stopped_and_resumed(common, tmp_path / "split", monkeypatch, method, stop)
+    assert f"interrupted at step {stopped_at};" in capsys.readouterr().err
+    straight, split = read_progress(tmp_path / "straight"), read_progress(tmp_path / "split")
+    assert [int(r["step"]) for r in split] == [50, 100, 150, 200] and split[1]["norm_cost_mean"] != ""
+    without_time = lambda rows: [{k: v for k, v in row.items() if k != "time_s"} for row in rows]  # noqa: E731
+    assert without_time(straight) == without_time(split)
+    assert (json.loads((tmp_path / "straight" / "eval.json").read_text()) ==
+            json.loads((tmp_path / "split" / "eval.json").read_text()))
+
+
 def test_a_run_saved_under_an_earlier_option_name_resumes(dataset, tmp_path):
     """Checkpoints of earlier versions name K policy_updates; they resume as backbone_updates."""
     common = ["--dataset", str(dataset), "--eval-every", "1000", "--checkpoint-every", "50", *SMALL]
