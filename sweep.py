@@ -656,7 +656,8 @@ def plot_cost_over_training(root: Path, method: str = "CARL", short_budget: int 
         return None
     columns = min(4, len(finished))
     panel_rows = (len(finished) + columns - 1) // columns
-    fig, axes = plt.subplots(panel_rows, columns, figsize=(3.6 * columns, 2.8 * panel_rows), squeeze=False)
+    fig, axes = plt.subplots(panel_rows, columns, figsize=(max(3.6 * columns, 5.0), 2.8 * panel_rows + 0.3),
+                             squeeze=False)
     for ax, (task, run_dirs) in zip(axes.flat, finished.items()):
         steps, _, cost = learning_curves(run_dirs)
         for run_dir, seed_cost in zip(run_dirs, cost):
@@ -670,7 +671,7 @@ def plot_cost_over_training(root: Path, method: str = "CARL", short_budget: int 
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(finished):]:
         ax.axis("off")
-    fig.suptitle(f"{method}: normalized cost during training (dashed: the budget; dotted: {short_budget // 1000}k "
+    fig.suptitle(f"{method}: normalized cost during training\n(dashed: the budget; dotted: {short_budget // 1000}k "
                  f"updates, the cpu preset)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
