@@ -459,7 +459,11 @@ def test_a_run_stopped_anywhere_resumes_to_the_same_progress_csv(dataset, tmp_pa
               *SMALL]
     carl.main([*common, "--out", str(tmp_path / "straight")])
     capsys.readouterr()
-    stopped_and_resumed(common, tmp_path / "split", monkeypatch, method, stop)
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal, wherever pytest runs
+    try:
+        stopped_and_resumed(common, tmp_path / "split", monkeypatch, method, stop)
+    finally:
+        signal.signal(signal.SIGINT, previous)
     assert f"interrupted at step {stopped_at};" in capsys.readouterr().err
     straight, split = read_progress(tmp_path / "straight"), read_progress(tmp_path / "split")
     assert [int(r["step"]) for r in split] == [50, 100, 150, 200] and split[1]["norm_cost_mean"] != ""
