@@ -415,9 +415,9 @@ def test_resume_continues_with_the_same_losses(dataset, tmp_path, monkeypatch):
     assert [int(r["step"]) for r in split] == [50, 100, 150, 200]
 
 
-def stopped_and_resumed(common: list[str], out: Path, monkeypatch, method: tuple[type, str], stop) -> None:
+def stopped_and_resumed(common: list[str], out: Path, monkeypatch, method: tuple[type, str], stop, code: int) -> None:
     """Run `common` into `out` with `method` (class, name) wrapped so that `stop(call_number)` runs before each
-    call, expect the run to exit as on Ctrl-C, then resume it unwrapped."""
+    call, expect the run to exit with `code`, then resume it unwrapped."""
     cls, name = method
     original, calls = getattr(cls, name), []
 
@@ -429,14 +429,15 @@ def stopped_and_resumed(common: list[str], out: Path, monkeypatch, method: tuple
     monkeypatch.setattr(cls, name, wrapped)
     with pytest.raises(SystemExit) as exit_:
         carl.main([*common, "--out", str(out)])
-    assert exit_.value.code == 130
+    assert exit_.value.code == code
     monkeypatch.undo()
     carl.main(["--resume", str(out)])
 
 
-def sigint_in_call(number: int):
-    """A `stop` for stopped_and_resumed: a real SIGINT at that call, as from Ctrl-C, in the middle of an update."""
-    return lambda call: call == number and signal.raise_signal(signal.SIGINT)
+def signal_in_call(number: int, signum: int):
+    """A `stop` for stopped_and_resumed: a real signal at that call (Ctrl-C's SIGINT, or SIGTERM as the sweep
+    queue sends), in the middle of an update."""
+    return lambda call: call == number and signal.raise_signal(signum)
 
 
 def keyboard_interrupt_in_call(number: int):
@@ -446,12 +447,14 @@ def keyboard_interrupt_in_call(number: int):
     return stop
 
 
-@pytest.mark.parametrize("method, stop, stopped_at", [
-    ((carl.CARL, "relabel"), sigint_in_call(75), 75),  # between the 75th update's FQE step and its backbone step
-    ((carl.Run, "evaluate"), keyboard_interrupt_in_call(1), 100),  # during the evaluation at step 100
+@pytest.mark.parametrize("method, stop, code, stopped_at", [
+    # between the 75th update's FQE step and its backbone step
+    ((carl.CARL, "relabel"), signal_in_call(75, signal.SIGINT), 130, 75),
+    ((carl.CARL, "relabel"), signal_in_call(75, signal.SIGTERM), 143, 75),
+    ((carl.Run, "evaluate"), keyboard_interrupt_in_call(1), 130, 100),  # during the evaluation at step 100
 ])
 def test_a_run_stopped_anywhere_resumes_to_the_same_progress_csv(dataset, tmp_path, monkeypatch, capsys, method,
-                                                                 stop, stopped_at):
+                                                                 stop, code, stopped_at):
     """Ctrl-C inside an update waits for the update to finish, and the log row due next keeps the sums from before
     the stop; Ctrl-C during an evaluation leaves it, and its log row, to the resumed run. Either way the resumed
     run writes every row and eval.json as the uninterrupted run does."""
@@ -461,7 +464,7 @@ def test_a_run_stopped_anywhere_resumes_to_the_same_progress_csv(dataset, tmp_pa
     capsys.readouterr()
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal, wherever pytest runs
     try:
-        stopped_and_resumed(common, tmp_path / "split", monkeypatch, method, stop)
+        stopped_and_resumed(common, tmp_path / "split", monkeypatch, method, stop, code)
     finally:
         signal.signal(signal.SIGINT, previous)
     assert f"interrupted at step {stopped_at};" in capsys.readouterr().err
