@@ -699,7 +699,9 @@ class Run:
 
     def restore(self, state: dict) -> None:
         self.step, self.train_time = state["step"], state["train_time"]
-        self.unlogged = state.get("unlogged", ({}, {}))  # not in checkpoints before 2026-12-18
+        sums, counts = state.get("unlogged", ({}, {}))  # not in checkpoints before 2026-12-18
+        self.unlogged = ({key: value.to(self.device) if torch.is_tensor(value) else value
+                          for key, value in sums.items()}, counts)
         self.learner.load_state_dict(state["learner"])
         self.generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])
@@ -757,8 +759,7 @@ def train(run: Run, out: Path) -> dict:
     from tqdm import tqdm
 
     cfg, total = run.cfg, run.cfg.steps or run.task.default_steps
-    sums = {key: value.to(run.device) if torch.is_tensor(value) else value for key, value in run.unlogged[0].items()}
-    log = MetricLog(out / "progress.csv", run.step, getattr(run.learner, "extra_metrics", ()), (sums, run.unlogged[1]))
+    log = MetricLog(out / "progress.csv", run.step, getattr(run.learner, "extra_metrics", ()), run.unlogged)
     sample = lambda: run.buffer.sample(cfg.batch_size)  # noqa: E731
     start = time.time() - run.train_time
 
