@@ -26,6 +26,7 @@ Report the finished runs and copy them into the repo (and the same with --preset
 from __future__ import annotations
 
 import argparse
+import csv
 import fcntl
 import json
 import os
@@ -96,6 +97,13 @@ def jobs_to_run(stages: list[Stage]) -> list[tuple[tuple, int]]:
     return list(jobs.values())
 
 
+def updates_done(run_dir: Path) -> int:
+    """The step of a started run's last progress.csv row (0 before its first): about where its resume goes on."""
+    path = run_dir / "progress.csv"
+    rows = list(csv.DictReader(path.open())) if path.is_file() else []
+    return int(rows[-1]["step"]) if rows else 0
+
+
 def build_then_run(task: str, command: list[str]) -> None:
     """A job's body: the task's dataset built if it is missing, then the run in this process's place. One build per
     task: its other runs wait on the lock until the file is there."""
@@ -140,9 +148,10 @@ def main(argv=None) -> None:
             missing = sorted({spec.task for spec, _, _ in jobs
                               if not collect.find_dataset(spec.task, build=False).exists()})
             total = sum(steps for _, steps in planned)
-            print("\n".join([" ".join(command[5:]) for _, command, _ in jobs] +
-                            [f"{len(jobs)} runs to run, {total:,} updates in all (a resumed run's counted whole); "
-                             f"datasets to build first: {', '.join(missing) or 'none'}"]))
+            left = sum(max(steps - updates_done(job[2]), 0) for job, steps in planned)
+            summary = (f"{len(jobs)} runs to run, {left:,} of their {total:,} updates left (a started run's from its "
+                       f"last progress.csv row); datasets to build first: {', '.join(missing) or 'none'}")
+            print("\n".join([" ".join(command[5:]) for _, command, _ in jobs] + [summary]))
             return
         if not jobs:
             break

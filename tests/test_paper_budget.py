@@ -93,7 +93,18 @@ def test_a_tiny_queue_runs_to_its_end_and_a_second_start_has_nothing_to_do(tmp_p
     assert result["steps"] == 200
     capsys.readouterr()
     queue.main(["--dry-run"])
-    assert capsys.readouterr().out.strip().startswith("0 runs to run, 0 updates in all")
+    assert capsys.readouterr().out.strip().startswith("0 runs to run, 0 of their 0 updates left")
+
+
+def test_the_dry_run_counts_a_started_runs_updates_from_its_last_row(tmp_path, monkeypatch, capsys):
+    carrun_dataset()
+    out = tmp_path / "runs"
+    monkeypatch.setattr(queue, "plan", lambda paper, osrl: [queue.Stage("smoke", out, ["CarRun"], ["CARL"], [10, 20])])
+    started = out / "CarRun" / "CARL" / "kappa5" / "seed10"
+    started.mkdir(parents=True)
+    (started / "progress.csv").write_text("step,time_s\n50,1.0\n150,3.0\n")
+    queue.main(["--dry-run"])
+    assert "2 runs to run, 250 of their 400 updates left" in capsys.readouterr().out
 
 
 def test_workers_below_one_are_refused():
