@@ -85,7 +85,9 @@ METHODS |= {"CPQ": ("osrl_baselines.py", ["--method", "cpq"], "all"),
             "BCQ-L": ("osrl_baselines.py", ["--method", "bcql"], "all"),
             "BEAR-L": ("osrl_baselines.py", ["--method", "bearl"], "all")}
 TABLE2 = {"TD3-BC": ("TD3-BC", "CARL"), "IQL": ("IQL", "CARL-IQL")}  # backbone -> (alone, CARL on it)
-EXTRA_COST_LIMITS = [10.0, 20.0, 40.0]  # CARL is also run at these (Table 4, Fig. 2); every method at the task's
+# The cost limits CARL is also run at (Table 4, Fig. 2), per suite; every method runs at its task's own kappa too.
+# The paper's Fig. 2 runs 20 and 40 on Bullet and 40 and 80 on Safety-Gymnasium; each list adds twice its kappa.
+EXTRA_COST_LIMITS = {"bullet": [10.0, 20.0, 40.0], "safety_gymnasium": [20.0, 40.0, 80.0]}
 
 
 @dataclass(frozen=True)
@@ -99,12 +101,16 @@ class RunSpec:
         return root / self.task / self.method / f"kappa{self.cost_limit:g}" / f"seed{self.seed}"
 
 
-def sweep_specs(tasks: list[str], methods: list[str], seeds: list[int], cost_limits: list[float]) -> list[RunSpec]:
+def sweep_specs(tasks: list[str], methods: list[str], seeds: list[int],
+                cost_limits: list[float] | None) -> list[RunSpec]:
+    """Every (task, method, seed, cost limit) run: CARL's at the task's kappa and at `cost_limits` (None: its
+    suite's EXTRA_COST_LIMITS), every other method's at the task's kappa."""
     specs = []
     for task in tasks:
         default_limit = world.TASKS[task].cost_limit
+        extra = EXTRA_COST_LIMITS[world.TASKS[task].suite] if cost_limits is None else cost_limits
         for method in methods:
-            limits = [default_limit] + ([k for k in cost_limits if k != default_limit] if method == "CARL" else [])
+            limits = [default_limit] + ([k for k in extra if k != default_limit] if method == "CARL" else [])
             specs += [RunSpec(task, method, seed, limit) for limit in limits for seed in seeds]
     return specs
 
@@ -946,8 +952,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--methods", nargs="+", default=DEFAULT_METHODS,
                    help=f"methods (default: {', '.join(DEFAULT_METHODS)}; also {', '.join(others)})")
     p.add_argument("--seeds", nargs="+", type=int, help="seeds (default: the preset's, 10 20 30)")
-    p.add_argument("--cost-limits", nargs="*", type=float, default=EXTRA_COST_LIMITS,
-                   help="extra cost limits CARL is also run at (Table 4); default 10 20 40")
+    p.add_argument("--cost-limits", nargs="*", type=float,
+                   help="extra cost limits CARL is also run at (Table 4; none if the option is given bare); default "
+                        "10 20 40 on Bullet tasks, 20 40 80 on Safety-Gymnasium tasks (the paper's Fig. 2)")
     p.add_argument("--steps", type=int, help="updates per run (default: the preset's)")
     p.add_argument("--dataset", action="append", default=[], metavar="TASK=PATH",
                    help="the task's dataset file (default: carl.py's lookup, which may build it)")

@@ -202,6 +202,17 @@ def test_dry_run_prints_the_plan_and_builds_nothing(tmp_path, monkeypatch, capsy
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
+def test_carl_runs_at_its_suites_cost_limits_unless_told_and_other_methods_at_kappa_alone():
+    """By default CARL also runs at 10, 20, 40 on a Bullet task (kappa 5) and at 20, 40, 80 on a Safety-Gymnasium one
+    (kappa 10), as the paper's Fig. 2; a given list replaces both; other methods run at the task's kappa only."""
+    def limits(method, cost_limits=None):
+        return {task: sorted({s.cost_limit for s in sweep.sweep_specs([task], [method], [10], cost_limits)})
+                for task in ("CarRun", "PointCircle1")}
+    assert limits("CARL") == {"CarRun": [5, 10, 20, 40], "PointCircle1": [10, 20, 40, 80]}
+    assert limits("CARL", [10]) == {"CarRun": [5, 10], "PointCircle1": [10]}
+    assert limits("CARL", []) == limits("BC-Safe") == {"CarRun": [5], "PointCircle1": [10]}
+
+
 def test_a_finished_sweep_needs_no_dataset(tmp_path, monkeypatch, capsys):
     """On a new machine, a sweep whose runs have all finished (here one exported paper run) looks up no dataset,
     so it builds none, and still reports its runs."""
