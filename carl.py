@@ -8,6 +8,12 @@ tasks, envs, data files and scores) is offline_world.py.
     python carl.py --task CarRun --backbone iql       # CARL wrapped around IQL instead of TD3-BC (Table 2)
     python carl.py --task CarRun --dataset FILE.hdf5  # any file in DSRL's hdf5 layout
     python carl.py --eval-only --checkpoint runs/CarRun/carl_seed10/checkpoint.pt
+
+Equations, Algorithm 1 and Tables 1 and 2 are numbered as in the paper's ICLR 2026 submission (OpenReview
+klB3AvQZqJ). The appendix tables are cited by the numbers of the version this project was specified from; the
+submission's text names them otherwise: the V_max ablation is its Table 5 (here Table 3), the cost limits its
+Table 6 (here Table 4), the hard filter its Table 8 (here Table 6), training on unsafe episodes its Figure 3 (here
+Table 5), the settings its Appendix C (here Table 7).
 """
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ interrupted ones resumed, so rerunning a sweep continues it. Results: results.cs
 (laid out like the paper's Table 1, and with IQL runs (--methods IQL CARL-IQL) Table 2's comparison of the two
 backbones), safety.md (each method safe or not, task by task, beside the data's reward range and safe share),
 paper.md (the verdicts beside the paper's own Table 1 numbers, docs/results/paper_table1.csv) and PNGs. The
-update's speed is bench.py's.
+update's speed is bench.py's. The paper's appendix tables are cited by the numbers carl.py's docstring explains.
 """
 from __future__ import annotations
 
