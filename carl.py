@@ -8,6 +8,7 @@ tasks, envs, data files and scores) is offline_world.py.
     python carl.py --task CarRun --backbone iql       # CARL wrapped around IQL instead of TD3-BC (Table 2)
     python carl.py --task CarRun --dataset FILE.hdf5  # any file in DSRL's hdf5 layout
     python carl.py --eval-only --checkpoint runs/CarRun/carl_seed10/checkpoint.pt
+    policy = carl.load_policy("runs/CarRun/carl_seed10/checkpoint.pt")  # in Python: action = policy(obs)
 
 Equations, Algorithm 1 and Tables 1 and 2 are numbered as in the paper's ICLR 2026 submission (OpenReview
 klB3AvQZqJ). The appendix tables are cited by the numbers of the version this project was specified from; the
@@ -898,6 +899,24 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
+def policy_from_checkpoint(state: dict, device: str) -> EnvPolicy:
+    cfg = Config(**state["config"])
+    task = get_task(cfg.task)
+    actor = BACKBONES[cfg.backbone].actor_class(task.obs_dim, task.act_dim, cfg.hidden).to(device)
+    actor.load_state_dict(state["actor"])
+    return make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(device))
+
+
+def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
+    """A run's trained policy, to act with outside this file: `policy(obs)` is the deterministic action (numpy)
+    for one raw observation of the task's env, normalized as in training.
+
+        policy = carl.load_policy("runs/CarRun/carl_seed10/checkpoint.pt")
+        action = policy(obs)
+    """
+    return policy_from_checkpoint(load_checkpoint(Path(checkpoint)), device)
+
+
 def eval_only(args: argparse.Namespace) -> None:
     state = load_checkpoint(Path(args.checkpoint))
     cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes,
@@ -905,9 +924,7 @@ def eval_only(args: argparse.Namespace) -> None:
     task = get_task(cfg.task)
     if env_missing(task):
         fail(env_missing(task))
-    actor = BACKBONES[cfg.backbone].actor_class(task.obs_dim, task.act_dim, cfg.hidden).to(args.device)
-    actor.load_state_dict(state["actor"])
-    policy = make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(args.device))
+    policy = policy_from_checkpoint(state, args.device)
     cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
     result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, workers=cfg.eval_workers)
     print(json.dumps(result))

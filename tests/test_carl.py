@@ -369,6 +369,11 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path):
     assert "normalized cost" in evaluated.stdout.strip().splitlines()[-1]
     # the first worker's block is the final evaluation's first episode, played the same way
     assert json.loads(evaluated.stdout.splitlines()[0])["episode_returns"][0] == final["episode_returns"][0]
+    # the same policy in a user's hands: carl.load_policy, played in this process
+    policy = carl.load_policy(out / "checkpoint.pt")
+    assert policy(np.zeros(CAR_RUN.obs_dim)).shape == (CAR_RUN.act_dim,)
+    again = carl.evaluate(policy, CAR_RUN, 5.0, 1, seed=10 + 10**6)
+    assert again["episode_returns"][0] == final["episode_returns"][0]
 
 
 def small_env_policy(task: world.Task, seed: int = 0):
