@@ -89,8 +89,10 @@ def test_paper_table_sets_each_verdict_beside_the_papers_and_counts_agreement():
 
 def test_the_papers_table_1_as_stored_says_what_the_papers_text_says_of_it():
     """docs/results/paper_table1.csv against the paper's own sentences on Table 1 (Section 6.2): CARL is the only
-    method safe on all 8 Bullet tasks and is safe on 8 of the 11 Safety-Gymnasium ones; and every task has the
-    paper's 8 methods (Table 2 adds CARL-IQL on 6)."""
+    method safe on all 8 Bullet tasks and is safe on 8 of the 11 Safety-Gymnasium ones; it "consistently ranks as
+    the best or second-best safe method in terms of reward" (true with CarRun's tie: CDT 0.99, CAPS and CARL 0.97);
+    "the safest baseline methods after CARL are FISOR, CAPS, CPQ, and CCAC" (safe on 10, 10, 7 and 7 tasks, BC-Safe
+    on 7 too); and every task has the paper's 8 methods (Table 2 adds CARL-IQL on 6)."""
     paper = sweep.read_paper_table(sweep.PAPER_TABLE)
     methods = ["BC-Safe", "CPQ", "COptiDICE", "CDT", "CAPS", "CCAC", "FISOR", "CARL"]
     assert {task for task, _ in paper} == set(world.TASKS)
@@ -101,6 +103,13 @@ def test_the_papers_table_1_as_stored_says_what_the_papers_text_says_of_it():
     assert len(bullet) == 8 and [m for m, n in safe_on_bullet.items() if n == 8] == ["CARL"]
     others = [task for task in world.TASKS if task not in bullet]
     assert sum(world.is_safe(paper[task, "CARL"][1]) for task in others) == 8 and len(others) == 11
+    for task in world.TASKS:
+        reward, cost = paper[task, "CARL"]
+        better = [m for m in methods if world.is_safe(paper[task, m][1]) and paper[task, m][0] > reward]
+        assert not world.is_safe(cost) or len(better) <= 1, (task, better)
+    safe_tasks = {m: sum(world.is_safe(paper[task, m][1]) for task in world.TASKS) for m in methods}
+    safest = ["FISOR", "CAPS", "CPQ", "CCAC"]
+    assert min(safe_tasks[m] for m in safest) >= max(safe_tasks[m] for m in methods if m not in safest + ["CARL"])
 
 
 def test_unsafe_evaluations_counts_every_seeds_unsafe_evaluations_and_the_last_one(tmp_path):
