@@ -35,8 +35,8 @@ STATE_EPS = 1e-10        # two continuous states (pi, Q_c) are "equal" when Q_c 
 
 @dataclass(frozen=True)
 class Variant:
-    """One point of the M, K grid (named as in carl.py); M (cost_updates) or K (policy_updates)
-    None means exact."""
+    """One point of the M, K grid (carl.py's cost_updates and backbone_updates, here cost_updates and
+    policy_updates); M or K None means exact."""
 
     name: str
     mode: str = "relabel"           # "relabel" (Eq. 3) or "filter" (action filter)
