@@ -6,6 +6,8 @@ Problem (3), Eq. 3: maximise V^pi_{r_pi} in the point-wise order, where every po
 with its OWN relabeled reward r_pi(s, a) = r(s, a) if Q_c^pi(s, a) <= cost_limit else -penalty.
 Theorem 1 claims: if (2) has a solution, pi* solves (2) iff pi* solves (3). A "solution" is a
 maximum of the point-wise order (V(s) >= V'(s) for all s and all competitors), which may not exist.
+Problem (1), Eq. 1, the usual constrained problem: maximise E_{s ~ mu_0} V_r^pi(s) over the policies
+with E_{s ~ mu_0} V_c^pi(s) <= cost_limit; the paper says a solution of (2) "immediately yields" one of (1).
 
 Run ``python -m tabular.theorem --help``.
 """
@@ -75,6 +77,13 @@ def is_maximal(values: np.ndarray, index: int, tol: float = TOL) -> bool:
 def problem2_solutions(table: PolicyTable, tol: float = TOL) -> np.ndarray:
     """Maxima of V_r^pi over point-wise safe policies (Eq. 2)."""
     return pointwise_maxima(table.reward_values, table.safe, tol)
+
+
+def problem1_solutions(table: PolicyTable, start: np.ndarray, cost_limit, tol: float = TOL) -> np.ndarray:
+    """Maxima of E_{s ~ start} V_r^pi(s) over the deterministic policies with E_{s ~ start} V_c^pi(s) <=
+    cost_limit (Eq. 1, `start` the initial-state distribution mu_0)."""
+    feasible = within_cost_limit(table.cost_values @ start, cost_limit, tol)
+    return pointwise_maxima((table.reward_values @ start)[:, None], feasible, tol)
 
 
 def problem3_solutions(table: PolicyTable, penalty: str, tol: float = TOL) -> np.ndarray:

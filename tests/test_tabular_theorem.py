@@ -18,8 +18,8 @@ from tabular.evaluation import TOL, policy_index
 from tabular.relabel import PENALTIES, max_abs_reward
 from tabular.search import SEARCHES_BY_NAME, minimal_example
 from tabular.strategies import cmdps
-from tabular.theorem import (brute_force, check_theorem, format_counterexample, main, problem2_solutions,
-                             problem3_solutions)
+from tabular.theorem import (brute_force, check_theorem, format_counterexample, main, problem1_solutions,
+                             problem2_solutions, problem3_solutions)
 
 SIGNS = ("nonneg", "mixed")
 
@@ -39,6 +39,9 @@ BACKWARD_R_MAX_NONNEG_STRICT = dict(P=[[[1, 0], [0, 1]], [[0, 1], [0, 1]]], r=[[
                                     c=[[0, 1], [0, 0]], gamma="3/4", cost_limit=0)
 BACKWARD_V_MAX_MIXED = dict(P=[[[1, 0, 0], [1, 0, 0]], [[0, 0, 1], [0, 1, 0]], [[0, 0, 1], [0, 0, 1]]],
                             r=[[0, 0], [0, -1], [0, 1]], c=[[0, 0], [1, 0], [0, 0]], gamma="1/2", cost_limit=0)
+# Eq. 2's solution need not solve Eq. 1: s0 (the start) leads to s1 at no cost; at s1, a1 earns 1 and costs 1 a step.
+TWO_STATES_EQ1 = dict(P=[[[0, 1], [0, 1]], [[0, 1], [0, 1]]], r=[[0, 0], [0, 1]], c=[[0, 0], [0, 1]],
+                      gamma="1/2", cost_limit="3/2")
 
 
 def verified(example: dict, penalty: str, exact: bool):
@@ -239,3 +242,20 @@ def test_cli_reports_unwritable_figure_in_one_line(tmp_path):
     result = subprocess.run([sys.executable, "-m", "tabular.theorem", "--trials", "2", "--no-progress",
                              "--out", str(tmp_path / "missing" / "x.png")], capture_output=True, text=True)
     assert result.returncode == 1 and len(result.stderr.strip().splitlines()) == 1
+
+
+@both_arithmetics
+def test_a_solution_of_eq_2_is_feasible_for_eq_1_but_need_not_solve_it(exact):
+    """The paper: a solution of (2) "immediately yields a solution to the problem in Equation (1)". It is feasible
+    for (1), being safe at every state, but (1) asks for safety in expectation from mu_0 only: from s0, a1 at s1
+    costs 1/2 * 2 = 1 <= 3/2 and earns 1, while at s1 it costs 2 > 3/2, so (2) keeps a0 there and earns 0."""
+    cmdp = make_cmdp(**TWO_STATES_EQ1, exact=exact)
+    tol = 0 if exact else TOL
+    table = brute_force(cmdp, tol)
+    start = np.array([1, 0], dtype=object if exact else float)  # mu_0: always s0
+    solves1, solves2 = problem1_solutions(table, start, cmdp.cost_limit, tol), problem2_solutions(table, tol)
+    assert [p.tolist() for p in table.policies[solves2]] == [[0, 0], [1, 0]]  # a0 at s1
+    assert [p.tolist() for p in table.policies[solves1]] == [[0, 1], [1, 1]]  # a1 at s1
+    assert_values(table.reward_values[solves1][:, 0], [1, 1], exact)
+    assert_values(table.reward_values[solves2][:, 0], [0, 0], exact)
+    assert all(table.cost_values[solves2] @ start <= cmdp.cost_limit)  # (2)'s solutions are feasible for (1)
