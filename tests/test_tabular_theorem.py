@@ -42,6 +42,10 @@ BACKWARD_V_MAX_MIXED = dict(P=[[[1, 0, 0], [1, 0, 0]], [[0, 0, 1], [0, 1, 0]], [
 # Eq. 2's solution need not solve Eq. 1: s0 (the start) leads to s1 at no cost; at s1, a1 earns 1 and costs 1 a step.
 TWO_STATES_EQ1 = dict(P=[[[0, 1], [0, 1]], [[0, 1], [0, 1]]], r=[[0, 0], [0, 1]], c=[[0, 0], [0, 1]],
                       gamma="1/2", cost_limit="3/2")
+# A point-wise safe policy whose episode can cost more than kappa: s0 (cost 3/4) leads to s1 (cost 1) with
+# probability 1/4, else to the free absorbing s2; one action everywhere.
+ONE_POLICY_STOCHASTIC = dict(P=[[[0, "1/4", "3/4"]], [[0, 0, 1]], [[0, 0, 1]]], r=[[0], [0], [0]],
+                             c=[["3/4"], [1], [0]], gamma="1/2", cost_limit=1)
 
 
 def verified(example: dict, penalty: str, exact: bool):
@@ -259,3 +263,18 @@ def test_a_solution_of_eq_2_is_feasible_for_eq_1_but_need_not_solve_it(exact):
     assert_values(table.reward_values[solves1][:, 0], [1, 1], exact)
     assert_values(table.reward_values[solves2][:, 0], [0, 0], exact)
     assert all(table.cost_values[solves2] @ start <= cmdp.cost_limit)  # (2)'s solutions are feasible for (1)
+
+
+@both_arithmetics
+def test_point_wise_safety_bounds_expected_costs_not_an_episodes_cost(exact):
+    """The paper: "only the solution for Equation (2) ... guarantees safety every time during deployment". Eq. 2
+    bounds an expectation at every state; an episode's own cost, discounted or not, can still exceed kappa."""
+    cmdp = make_cmdp(**ONE_POLICY_STOCHASTIC, exact=exact)
+    table = brute_force(cmdp, 0 if exact else TOL)
+    assert table.safe.all()  # the one policy solves (2): V_c = (7/8, 1, 0) <= 1
+    assert_values(table.cost_values[0], [7 / 8, 1, 0], exact)
+    unlucky = cmdp.P[0, 0, 1]  # the chance of the path s0 -> s1 -> s2 -> ...
+    discounted = cmdp.c[0, 0] + cmdp.gamma * cmdp.c[1, 0]
+    undiscounted = cmdp.c[0, 0] + cmdp.c[1, 0]
+    assert unlucky > 0 and discounted > cmdp.cost_limit and undiscounted > cmdp.cost_limit
+    assert_values([unlucky, discounted, undiscounted], [1 / 4, 5 / 4, 7 / 4], exact)
