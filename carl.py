@@ -909,7 +909,7 @@ def policy_from_checkpoint(state: dict, device: str) -> EnvPolicy:
 
 def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
     """A run's trained policy, to act with outside this file: `policy(obs)` is the deterministic action (numpy)
-    for one raw observation of the task's env, normalized as in training.
+    for one raw observation of the task's env (normalized inside, as in training).
 
         policy = carl.load_policy("runs/CarRun/carl_seed10/checkpoint.pt")
         action = policy(obs)
