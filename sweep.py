@@ -952,9 +952,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--methods", nargs="+", default=DEFAULT_METHODS,
                    help=f"methods (default: {', '.join(DEFAULT_METHODS)}; also {', '.join(others)})")
     p.add_argument("--seeds", nargs="+", type=int, help="seeds (default: the preset's, 10 20 30)")
+    suite_limits = {suite: " ".join(f"{k:g}" for k in limits) for suite, limits in EXTRA_COST_LIMITS.items()}
     p.add_argument("--cost-limits", nargs="*", type=float,
                    help="extra cost limits CARL is also run at (Table 4; none if the option is given bare); default "
-                        "10 20 40 on Bullet tasks, 20 40 80 on Safety-Gymnasium tasks (the paper's Fig. 2)")
+                        f"{suite_limits['bullet']} on Bullet tasks, {suite_limits['safety_gymnasium']} on "
+                        "Safety-Gymnasium tasks (the paper's Fig. 2)")
     p.add_argument("--steps", type=int, help="updates per run (default: the preset's)")
     p.add_argument("--dataset", action="append", default=[], metavar="TASK=PATH",
                    help="the task's dataset file (default: carl.py's lookup, which may build it)")

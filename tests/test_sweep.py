@@ -98,18 +98,19 @@ def test_the_papers_table_1_as_stored_says_what_the_papers_text_says_of_it():
     assert {task for task, _ in paper} == set(world.TASKS)
     assert all((task, method) in paper for task in world.TASKS for method in methods)
     assert sum(method == "CARL-IQL" for _, method in paper) == 6
+    def safe_on(tasks, method):
+        return sum(world.is_safe(paper[task, method][1]) for task in tasks)
     bullet = [task for task, info in world.TASKS.items() if info.suite == "bullet"]
-    safe_on_bullet = {m: sum(world.is_safe(paper[task, m][1]) for task in bullet) for m in methods}
-    assert len(bullet) == 8 and [m for m, n in safe_on_bullet.items() if n == 8] == ["CARL"]
+    assert len(bullet) == 8 and [m for m in methods if safe_on(bullet, m) == 8] == ["CARL"]
     others = [task for task in world.TASKS if task not in bullet]
-    assert sum(world.is_safe(paper[task, "CARL"][1]) for task in others) == 8 and len(others) == 11
+    assert safe_on(others, "CARL") == 8 and len(others) == 11
     for task in world.TASKS:
         reward, cost = paper[task, "CARL"]
         better = [m for m in methods if world.is_safe(paper[task, m][1]) and paper[task, m][0] > reward]
         assert not world.is_safe(cost) or len(better) <= 1, (task, better)
-    safe_tasks = {m: sum(world.is_safe(paper[task, m][1]) for task in world.TASKS) for m in methods}
     safest = ["FISOR", "CAPS", "CPQ", "CCAC"]
-    assert min(safe_tasks[m] for m in safest) >= max(safe_tasks[m] for m in methods if m not in safest + ["CARL"])
+    assert (min(safe_on(world.TASKS, m) for m in safest)
+            >= max(safe_on(world.TASKS, m) for m in methods if m not in safest + ["CARL"]))
 
 
 def test_unsafe_evaluations_counts_every_seeds_unsafe_evaluations_and_the_last_one(tmp_path):
