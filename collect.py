@@ -385,9 +385,11 @@ def steps_per_learner(total: int, workers: int) -> list[int]:
     return [base + (1 if i < extra else 0) for i in range(workers)]
 
 
-def collect_episodes(cfg: CollectConfig, progress: bool = True, partial: Path | None = None) -> list[Episode]:
-    """Run the learners in parallel processes and gather every finished episode they played; with `partial`
-    (open_partial's folder), they checkpoint there and go on from the checkpoints they find."""
+def collect_episodes(cfg: CollectConfig, progress: bool = True, partial: Path | None = None,
+                     parallel: int | None = None) -> list[Episode]:
+    """Run the learners in processes, `parallel` at a time (default: all), and gather every finished episode they
+    played; with `partial` (open_partial's folder), they checkpoint there and go on from the checkpoints they find.
+    The episodes do not depend on `parallel`: each learner is its own seeded process, and they are sorted below."""
     from tqdm import tqdm
 
     total = cfg.steps_total()
@@ -401,11 +403,12 @@ def collect_episodes(cfg: CollectConfig, progress: bool = True, partial: Path | 
     done = sum(min(checkpoints.steps(), share) for checkpoints, share in zip(saved, shares))
     bar = tqdm(total=total, initial=done, desc=f"collect {cfg.task}", unit="step", unit_scale=True,
                dynamic_ncols=True, disable=not progress)
+    waiting, running = list(range(cfg.workers)), set()
     try:
-        for proc in procs:
-            proc.start()
-        running = set(range(cfg.workers))
-        while running:
+        while waiting or running:
+            while waiting and len(running) < (parallel or cfg.workers):
+                running.add(waiting[0])
+                procs[waiting.pop(0)].start()
             try:
                 message = outbox.get(timeout=5)
             except queue.Empty:
@@ -428,7 +431,8 @@ def collect_episodes(cfg: CollectConfig, progress: bool = True, partial: Path | 
         for proc in procs:
             if proc.is_alive():
                 proc.terminate()
-            proc.join(timeout=10)
+            if proc.pid is not None:  # started
+                proc.join(timeout=10)
     episodes.sort(key=lambda e: (e.env_step, e.worker))
     return episodes
 
@@ -576,16 +580,16 @@ def episodes_from_file(path: Path, task: world.Task) -> list[Episode]:
 def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_steps: int | None = None,
                   workers: int = 2, episodes: int | None = None, progress: bool = True,
                   reward_range: str = "all", source: Path | None = None, cost_bins: int | None = None,
-                  reward_bins: int | None = None) -> Path:
+                  reward_bins: int | None = None, parallel: int | None = None) -> Path:
     """Collect (or read `source`), filter and balance, write <out> (default: world.cached_dataset_path) and
-    return its path."""
+    return its path. `parallel`: learners at a time (default: all `workers`); it changes the time, not the file."""
     task = world.get_task(task_name)
     cfg = task_config(task_name, seed=seed, env_steps=env_steps, workers=workers, episodes=episodes,
                       reward_range=reward_range, cost_bins=cost_bins, reward_bins=reward_bins)
     if cfg.cost_bins < 1 or cfg.reward_bins < 1:
         raise ValueError("cost_bins and reward_bins must be >= 1")
-    if cfg.steps_total() < 1 or cfg.workers < 1:
-        raise ValueError("env_steps and workers must be >= 1")
+    if cfg.steps_total() < 1 or cfg.workers < 1 or (parallel is not None and parallel < 1):
+        raise ValueError("env_steps, workers and parallel must be >= 1")
     out = Path(out) if out is not None else world.cached_dataset_path(task)
     out.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
@@ -594,7 +598,7 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
         print(f"resuming the build from its checkpoints in {partial} (learners at "
               f"{', '.join(f'{steps:,}' for steps in resumed_at)} env steps)", file=sys.stderr)
     try:
-        collected = episodes_from_file(source, task) if source else collect_episodes(cfg, progress, partial)
+        collected = episodes_from_file(source, task) if source else collect_episodes(cfg, progress, partial, parallel)
     except BaseException:
         if partial and not has_checkpoints(partial):
             discard(partial)  # nothing to resume from: leave nothing behind
@@ -669,7 +673,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--env-steps", type=int,
                    help="env steps, all learners together (default per task: "
                         + ", ".join(f"{k} {v:,}" for k, v in DEFAULT_ENV_STEPS.items()) + ")")
-    p.add_argument("--workers", type=int, default=2, help="parallel learners, one CPU core each (default: 2)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="learners, each its own process and seed; part of the data's settings (default: 2)")
+    p.add_argument("--parallel", type=int, metavar="N",
+                   help="learners running at a time, one CPU core each (default: all of --workers); fewer takes "
+                        "longer and writes the same file, for a machine whose other cores are busy")
     p.add_argument("--episodes", type=int,
                    help="episodes to keep after the grid filter (default: as many as DSRL's file; "
                         "0: keep every episode under the cost max)")
@@ -696,6 +704,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error("--env-steps must be >= 1")
     if args.workers < 1:
         p.error("--workers must be >= 1")
+    if args.parallel is not None and args.parallel < 1:
+        p.error("--parallel must be >= 1")
     if args.episodes is not None and args.episodes < 0:
         p.error("--episodes must be >= 0")
     if any(bins is not None and bins < 1 for bins in (args.cost_bins, args.reward_bins)):
@@ -714,7 +724,7 @@ def main(argv: list[str] | None = None) -> None:
         path = build_dataset(args.task, out=Path(args.out) if args.out else None, seed=args.seed,
                              env_steps=args.env_steps, workers=args.workers, episodes=args.episodes,
                              progress=not args.no_progress, reward_range=args.reward_range, source=args.source,
-                             cost_bins=args.cost_bins, reward_bins=args.reward_bins)
+                             cost_bins=args.cost_bins, reward_bins=args.reward_bins, parallel=args.parallel)
     except (KeyboardInterrupt, world.Terminated) as stop:
         partial = partial_dir(Path(args.out) if args.out else world.cached_dataset_path(world.TASKS[args.task]))
         resume = f"; the same command resumes the build from {partial}" if has_checkpoints(partial) else ""

@@ -10,8 +10,9 @@
   3. issue 27's runs: CDT on CarRun and DroneRun (cpu), CPQ, COptiDICE and CDT at seeds 20 and 30 where close.
 
 Every run is one job of sweep.py's Ray pool, taken in this order whenever one of the two workers is free, so no
-core waits for the other's stage to end. A run whose task has no dataset yet builds it first (collect.py, with its
-2 learners), under a lock, so that the task's other runs wait for that one build. Close verdicts are looked up
+core waits for the other's stage to end. A run whose task has no dataset yet builds it first (collect.py, its 2
+learners one after the other on the job's one core: the same file as side by side), under a lock, so that the
+task's other runs wait for that one build. Close verdicts are looked up
 again once a round of jobs is done: a close seed 10 that lands in one round gets its seeds 20 and 30 in the next.
 Shorter runs go before longer ones where the order is free: a machine here may not outlive a session (about 3 h),
 and a run's checkpoint does not outlive its machine, so a 200k run (about 1.5 h) can land where a 400k one cannot.
@@ -117,7 +118,8 @@ def build_then_run(task: str, command: list[str]) -> None:
         with path.with_name(path.name + ".lock").open("w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             if not path.exists():
-                collect.main(["--task", task, "--no-progress"])  # SystemExit(143) where stopped: it checkpointed
+                # one learner at a time: the other core is the other job's; SystemExit(143) where stopped
+                collect.main(["--task", task, "--no-progress", "--parallel", "1"])
     except world.Terminated:  # while it waited for the lock
         raise SystemExit(143)
     os.execv(command[0], command)

@@ -151,7 +151,7 @@ def test_lagrange_update_and_limit_sweep():
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("argv", [["--task", "Nope"], ["--task", "CarRun", "--env-steps", "0"],
                                   ["--task", "CarRun", "--workers", "0"], ["--task", "CarRun", "--cost-bins", "0"],
-                                  []])
+                                  ["--task", "CarRun", "--parallel", "0"], []])
 def test_bad_arguments_exit_nonzero(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         collect.main(argv)
@@ -253,11 +253,13 @@ def test_short_collection_on_carrun_writes_a_valid_dataset(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["car.hdf5", "car.hdf5.png", "car.hdf5.summary.json"]
 
 
-def test_same_seed_same_file(tmp_path):
-    """Two builds with one seed write the same arrays (on one machine; PPO's floats may differ across CPUs)."""
+def test_same_seed_same_file_whether_the_learners_run_side_by_side_or_one_at_a_time(tmp_path):
+    """Two builds with one seed write the same arrays (on one machine; PPO's floats may differ across CPUs), the
+    second with its two learners one after the other (--parallel 1, for a machine whose other core is busy)."""
     first, again = (world.load_dataset(collect.build_dataset("CarRun", out=tmp_path / f"{name}.hdf5", seed=1,
-                                                            env_steps=2048, episodes=0, progress=False), CAR)
-                    for name in ("first", "again"))
+                                                            env_steps=2048, episodes=0, progress=False,
+                                                            parallel=parallel), CAR)
+                    for name, parallel in (("first", None), ("again", 1)))
     assert len(first["rewards"]) >= 4 * CAR.max_steps
     assert all(np.array_equal(first[key], again[key]) for key in world.DSRL_KEYS)
 

@@ -70,13 +70,13 @@ def test_the_200k_runs_go_before_the_300k_and_400k_ones_where_the_order_is_free(
                for task in ["AntRun", "AntVelocity", "HalfCheetahVelocity"])
 
 
-def test_a_missing_dataset_is_built_once_then_the_run_takes_the_process(monkeypatch):
+def test_a_missing_dataset_is_built_once_one_learner_at_a_time_then_the_run_takes_the_process(monkeypatch):
     built, ran = [], []
     monkeypatch.setattr(collect, "main", lambda argv: (built.append(argv), carrun_dataset()))
     monkeypatch.setattr(queue.os, "execv", lambda program, command: ran.append(command))
     for _ in range(2):
         queue.build_then_run("CarRun", ["/bin/echo", "run"])
-    assert built == [["--task", "CarRun", "--no-progress"]] and ran == [["/bin/echo", "run"]] * 2
+    assert built == [["--task", "CarRun", "--no-progress", "--parallel", "1"]] and ran == [["/bin/echo", "run"]] * 2
 
 
 def test_a_run_waits_for_its_tasks_build_and_stops_on_sigterm_while_it_waits():
