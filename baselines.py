@@ -32,9 +32,7 @@ class BehaviourCloning:
     def update(self, sample) -> dict[str, torch.Tensor]:
         batch = sample()
         loss = F.mse_loss(self.actor(batch["obs"]), batch["actions"])
-        self.optim.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optim.step()
+        carl.gradient_step(self.optim, loss)
         return {"actor_loss": loss.detach()}
 
     def state_dict(self) -> dict:

@@ -224,9 +224,7 @@ class TD3BC:
             target_q = batch["rewards"] + cfg.gamma * (1 - batch["dones"]) * next_q
         q = self.critic(batch["obs"], batch["actions"])
         critic_loss = (q - target_q).pow(2).mean(1).sum()  # MSE of Q1 plus MSE of Q2
-        self.critic_optim.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optim.step()
+        gradient_step(self.critic_optim, critic_loss)
 
         self.updates += 1
         if self.updates % cfg.policy_delay == 0:
@@ -246,9 +244,7 @@ class TD3BC:
         objective = self.actor_objective(batch["obs"], actions)
         lmbda = self.cfg.alpha / objective.abs().mean().detach()
         loss = -lmbda * objective.mean() + F.mse_loss(actions, batch["actions"])
-        self.actor_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        self.actor_optim.step()
+        gradient_step(self.actor_optim, loss)
         return loss.detach(), lmbda
 
     def state_dict(self) -> dict:
@@ -320,9 +316,7 @@ class CostCritic:
         """Algorithm 1, policy evaluation: Q_c(s, a) <- c + gamma Q_c'(s', pi(s'))."""
         target, next_q = self.fqe_target(batch, policy)
         loss = F.mse_loss(self.net(batch["obs"], batch["actions"])[0], target)
-        self.optim.zero_grad(set_to_none=True)
-        loss.backward()
-        self.optim.step()
+        gradient_step(self.optim, loss)
         soft_update(self.target, self.net, self.cfg.tau)
         return {"cost_loss": loss.detach(), "cost_q_pi": next_q.mean()}
 
