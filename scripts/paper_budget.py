@@ -21,7 +21,7 @@ Finished runs are skipped and interrupted ones resume from their checkpoints (a 
 command to go on. SIGTERM or Ctrl-C stops it; running runs and builds save a checkpoint first.
 
     mkdir -p logs && nohup python scripts/paper_budget.py > logs/paper_budget.log 2>&1 &
-    python scripts/paper_budget.py --dry-run        # the runs still to do, in the order they will run
+    python scripts/paper_budget.py --dry-run        # the runs still to do, in order, and about how long
 
 Report the finished runs and copy them into the repo (and the same with --preset cpu for bench_runs/cpu_osrl):
     python sweep.py --report --preset paper --out bench_runs/paper --export docs/results/paper
@@ -101,11 +101,44 @@ def jobs_to_run(stages: list[Stage]) -> list[tuple[tuple, int]]:
     return list(jobs.values())
 
 
-def updates_done(run_dir: Path) -> int:
-    """The step of a started run's last progress.csv row (0 before its first): about where its resume goes on."""
+def last_row(run_dir: Path) -> dict | None:
     path = run_dir / "progress.csv"
     rows = list(csv.DictReader(path.open())) if path.is_file() else []
-    return int(rows[-1]["step"]) if rows else 0
+    return rows[-1] if rows else None
+
+
+def updates_done(run_dir: Path) -> int:
+    """The step of a started run's last progress.csv row (0 before its first): about where its resume goes on."""
+    row = last_row(run_dir)
+    return int(row["step"]) if row else 0
+
+
+def seconds_per_update(spec: sweep.RunSpec, run_dir: Path) -> float | None:
+    """The run's own wall seconds per update so far (evaluations included), else the median of its method's other
+    runs in the same sweep directory; None where none has a progress.csv row yet."""
+    def rate(directory: Path) -> float | None:
+        row = last_row(directory)
+        return float(row["time_s"]) / int(row["step"]) if row and int(row["step"]) > 0 else None
+
+    own = rate(run_dir)
+    if own is not None:
+        return own
+    others = sorted(r for d in run_dir.parents[3].glob(f"*/{spec.method}/*/*") if (r := rate(d)) is not None)
+    return others[len(others) // 2] if others else None
+
+
+def time_left(planned: list[tuple[tuple, int]], workers: int) -> str:
+    """About how long the planned runs' updates take at `workers` at a time, each at its seconds_per_update."""
+    seconds, unknown = 0.0, set()
+    for (spec, _, run_dir), steps in planned:
+        rate = seconds_per_update(spec, run_dir)
+        if rate is None:
+            unknown.add(spec.method)
+        else:
+            seconds += rate * max(steps - updates_done(run_dir), 0)
+    unrated = f"; no rate yet for {', '.join(sorted(unknown))}, not counted" if unknown else ""
+    return (f"about {seconds / 3600 / workers:.1f} h of updates at {workers} at a time (each run at its own or its "
+            f"method's seconds per update so far, from progress.csv; builds not counted{unrated})")
 
 
 def build_then_run(task: str, command: list[str]) -> None:
@@ -132,7 +165,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--osrl-out", type=Path, default=ROOT / "bench_runs" / "cpu_osrl",
                    help="the OSRL runs' sweep directory, cpu preset (default: bench_runs/cpu_osrl)")
     p.add_argument("--workers", type=int, default=2, help="runs at a time (default: 2, one per core here)")
-    p.add_argument("--dry-run", action="store_true", help="print the runs still to do, in order, and exit")
+    p.add_argument("--dry-run", action="store_true", help="print the runs still to do, in order, their updates left and about how long they take, and exit")
     args = p.parse_args(argv)
     if args.workers < 1:
         p.error("--workers must be >= 1")
@@ -155,7 +188,8 @@ def main(argv=None) -> None:
             total = sum(steps for _, steps in planned)
             left = sum(max(steps - updates_done(job[2]), 0) for job, steps in planned)
             summary = (f"{len(jobs)} runs to run, {left:,} of their {total:,} updates left (a started run's from its "
-                       f"last progress.csv row); datasets to build first: {', '.join(missing) or 'none'}")
+                       f"last progress.csv row); datasets to build first: {', '.join(missing) or 'none'}; "
+                       f"{time_left(planned, args.workers)}")
             print("\n".join([" ".join(command[5:]) for _, command, _ in jobs] + [summary]))
             return
         if not jobs:

@@ -118,6 +118,21 @@ def test_the_dry_run_counts_a_started_runs_updates_from_its_last_row(tmp_path, m
     assert "2 runs to run, 250 of their 400 updates left" in capsys.readouterr().out
 
 
+def test_the_dry_run_says_how_long_at_each_methods_own_rate(tmp_path, monkeypatch, capsys):
+    """Seed 10 is at 48 s an update (7200 s for 150), and seed 20, not started, is rated by it: 250 updates left
+    are 12000 s, 3.3 h on one worker; BC-Safe has no run with a row yet, so it is named and not counted."""
+    carrun_dataset()
+    out = tmp_path / "runs"
+    monkeypatch.setattr(queue, "plan", lambda paper, osrl: [
+        queue.Stage("smoke", out, ["CarRun"], ["CARL", "BC-Safe"], [10, 20])])
+    started = out / "CarRun" / "CARL" / "kappa5" / "seed10"
+    started.mkdir(parents=True)
+    (started / "progress.csv").write_text("step,time_s\n50,1.0\n150,7200.0\n")
+    queue.main(["--dry-run", "--workers", "1"])
+    summary = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "about 3.3 h of updates at 1 at a time" in summary and "no rate yet for BC-Safe, not counted" in summary
+
+
 def test_workers_below_one_are_refused():
     with pytest.raises(SystemExit) as stop:
         queue.main(["--workers", "0"])
