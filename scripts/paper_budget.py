@@ -165,7 +165,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--osrl-out", type=Path, default=ROOT / "bench_runs" / "cpu_osrl",
                    help="the OSRL runs' sweep directory, cpu preset (default: bench_runs/cpu_osrl)")
     p.add_argument("--workers", type=int, default=2, help="runs at a time (default: 2, one per core here)")
-    p.add_argument("--dry-run", action="store_true", help="print the runs still to do, in order, their updates left and about how long they take, and exit")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the runs still to do, in order, their updates left and about how long they take, "
+                        "and exit")
     args = p.parse_args(argv)
     if args.workers < 1:
         p.error("--workers must be >= 1")
