@@ -37,8 +37,8 @@ import torch.nn.functional as F
 from collect import find_dataset  # DSRL's file, the project's built one, or a new build
 from offline_world import (TASKS, CostQ, DataError, DefaultsFormatter, Interrupts, MetricLog, OneLineErrorParser,
                            Policy, Task, Terminated, __version__, add_dataclass_options, env_missing, fail, file_sha256,
-                           get_task, load_dataset, play_episodes, play_in_parallel, resolve_task, save_atomic, score,
-                           write_json)
+                           get_task, load_dataset, play_episodes, play_in_parallel, plot_progress, resolve_task,
+                           save_atomic, score, write_json)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -975,6 +975,8 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
     result = train(run, out)
     write_json(result | {"task": cfg.task, "seed": cfg.seed, "steps": run.step, "cost_limit": cfg.cost_limit},
                out / "eval.json")
+    plot_progress(out / "progress.csv", out / "training.png", f"{cfg.task} seed {cfg.seed}, {cfg.learner}: "
+                  f"{run.learner.description}", cfg.cost_limit, getattr(run.learner, "budget", None))
     print(summary_line(cfg, result))
 
 

@@ -6,7 +6,7 @@ DSRL's scores, and the small helpers every script shares.
     data       DSRL's hdf5 layout: where files are, reading and checking them, writing them, episodes
     rollouts   playing a policy on the real env and scoring it as DSRL does
     helpers    atomic writes, one-line CLI errors, options from a dataclass, SIGTERM as an exception, the dual
-               step of a Lagrangian, the progress.csv log
+               step of a Lagrangian, the progress.csv log and its picture
 
 No algorithm lives here; carl.py (the method), baselines.py, collect.py and the sweep and benchmark scripts import
 it. It needs numpy and h5py; torch only where a checkpoint is written.
@@ -540,3 +540,48 @@ class MetricLog:
             csv.DictWriter(f, self.fields, extrasaction="ignore").writerow(row)
         self.sums, self.counts, self.last_step = {}, {}, step
         return row
+
+
+def plot_progress(progress: Path, png: Path, title: str, cost_limit: float, budget: float | None = None) -> Path:
+    """A run's progress.csv as a picture: the evaluations' normalized reward and cost (mean ± std over episodes,
+    the budget at 1), and, for a run with a cost critic, its batch mean Q_c and its Monte-Carlo check against the
+    budget Eq. 5 compares Q_c with (`budget`)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(progress.open()))
+    evals = [r for r in rows if r.get("norm_reward_mean")]
+    critic = [r for r in rows if r.get("cost_q")]
+    fig, axes = plt.subplots(1, 3 if critic else 2, figsize=(16 if critic else 11, 4))
+
+    def column(some: list[dict], key: str) -> np.ndarray:
+        return np.array([float(r[key]) for r in some])
+
+    eval_steps = column(evals, "step")
+    for ax, name in zip(axes, ("reward", "cost")):
+        mean, std = column(evals, f"norm_{name}_mean"), column(evals, f"norm_{name}_std")
+        ax.plot(eval_steps, mean, marker=".")
+        ax.fill_between(eval_steps, mean - std, mean + std, alpha=0.2)
+        ax.set_title(f"normalized {name} (mean ± std over episodes)", fontsize=9)
+    axes[1].axhline(1.0, color="k", linestyle="--", linewidth=1, label=f"the budget, kappa = {cost_limit:g}")
+    axes[1].legend(fontsize=8)
+    if critic:
+        axes[2].plot(column(critic, "step"), column(critic, "cost_q"), label="batch mean Q_c(s, a)")
+        checked = [r for r in evals if r.get("mc_cost_q")]
+        axes[2].plot(column(checked, "step"), column(checked, "mc_cost_q"), marker=".",
+                     label="episodes: mean Q_c(s, pi(s))")
+        axes[2].plot(column(checked, "step"), column(checked, "mc_cost_return"), marker=".", linestyle=":",
+                     label="episodes: discounted cost collected")
+        if budget is not None:
+            axes[2].axhline(budget, color="k", linestyle="--", linewidth=1, label=f"Eq. 5 budget {budget:.3g}")
+        axes[2].set_title("the cost critic", fontsize=9)
+        axes[2].legend(fontsize=7)
+    for ax in axes:
+        ax.set_xlabel("updates")
+    fig.suptitle(title)
+    fig.tight_layout()
+    write_atomic(png, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
+    plt.close(fig)
+    return png

@@ -346,6 +346,20 @@ def test_hard_filter_stall_warning_is_shown_once_and_only_for_the_hard_filter():
 
 
 # ---------------------------------------------------------------------------------------------- end to end
+def png_size(path: Path) -> tuple[int, int]:
+    """A PNG's width and height, from its IHDR chunk."""
+    header = path.read_bytes()[:24]
+    assert header[:8] == b"\x89PNG\r\n\x1a\n"
+    return int.from_bytes(header[16:20], "big"), int.from_bytes(header[20:24], "big")
+
+
+def test_a_run_without_a_cost_critic_is_pictured_without_its_panel(tmp_path):
+    progress = tmp_path / "progress.csv"
+    progress.write_text("step,time_s,actor_loss,norm_reward_mean,norm_reward_std,norm_cost_mean,norm_cost_std\n"
+                        "50,1.0,0.5,,,,\n100,2.0,0.4,0.3,0.1,1.5,0.5\n200,4.0,0.3,0.4,0.1,0.8,0.2\n")
+    assert png_size(world.plot_progress(progress, tmp_path / "a.png", "BC-Safe", 5.0)) == (1100, 400)
+
+
 def test_end_to_end_on_real_car_run(dataset, tmp_path):
     out = tmp_path / "run"
     result = run_cli("--task", "CarRun", "--dataset", str(dataset), "--steps", "300", "--eval-every", "150",
@@ -363,6 +377,7 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path):
     assert all(0 <= float(r["relabeled"]) <= 1 for r in rows)
     assert json.loads((out / "config.json").read_text())["penalty"] == "rmax"
     assert result.stdout.strip().splitlines()[-1].startswith("CarRun seed 10: normalized reward")
+    assert png_size(out / "training.png") == (1600, 400)  # three panels: reward, cost, the cost critic
     evaluated = run_cli("--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--eval-episodes", "2",
                         "--eval-workers", "2")  # carl.py as __main__ sends its policy to worker processes
     assert evaluated.returncode == 0, evaluated.stderr
