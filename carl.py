@@ -7,7 +7,7 @@ tasks, envs, data files and scores) is offline_world.py.
     python carl.py --task CarRun                      # train on the task's dataset, evaluate, save
     python carl.py --task CarRun --backbone iql       # CARL wrapped around IQL instead of TD3-BC (Table 2)
     python carl.py --task CarRun --dataset FILE.hdf5  # any file in DSRL's hdf5 layout
-    python carl.py --eval-only --checkpoint runs/CarRun/carl_seed10/checkpoint.pt
+    python carl.py --eval-only --checkpoint runs/CarRun/carl_seed10/checkpoint.pt  # --video episode.gif: and watch it
     policy = carl.load_policy("runs/CarRun/carl_seed10/checkpoint.pt")  # in Python: action = policy(obs)
 
 Equations, Algorithm 1 and Tables 1 and 2 are numbered as in the paper's ICLR 2026 submission (OpenReview
@@ -37,8 +37,8 @@ import torch.nn.functional as F
 from collect import find_dataset  # DSRL's file, the project's built one, or a new build
 from offline_world import (TASKS, CostQ, DataError, DefaultsFormatter, Interrupts, MetricLog, OneLineErrorParser,
                            Policy, Task, Terminated, __version__, add_dataclass_options, env_missing, fail, file_sha256,
-                           get_task, load_dataset, play_episodes, play_in_parallel, plot_progress, resolve_task,
-                           save_atomic, score, write_json)
+                           get_task, load_dataset, play_episodes, play_in_parallel, plot_progress, record_episode,
+                           resolve_task, save_atomic, score, write_json)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -863,6 +863,8 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
                         "extend it; --device and --threads are this command's)")
     p.add_argument("--eval-only", action="store_true", help="evaluate --checkpoint and exit")
     p.add_argument("--checkpoint", metavar="PATH", help="checkpoint for --eval-only")
+    p.add_argument("--video", metavar="GIF", help="with --eval-only: also save the first evaluation episode as an "
+                                                  "animated GIF (Bullet tasks render on the CPU, about 0.2 s a frame)")
     args = p.parse_args(argv)
     try:
         args.task = resolve_task(args.task)  # DSRL's names become the short one (config.json keeps that)
@@ -875,6 +877,8 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
         p.error(error)
     if args.eval_only and not args.checkpoint:
         p.error("--eval-only needs --checkpoint PATH")
+    if args.video and not args.eval_only:
+        p.error("--video needs --eval-only --checkpoint PATH")
     return args
 
 
@@ -922,6 +926,14 @@ def eval_only(args: argparse.Namespace) -> None:
     cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
     result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, workers=cfg.eval_workers)
     print(json.dumps(result))
+    if args.video:
+        try:
+            episode_return, episode_cost = record_episode(policy, task, cfg.seed + 10**6, Path(args.video))
+        except Exception as err:  # e.g. MuJoCo without an OpenGL it can use
+            fail(f"--video: {task.env_id} could not be rendered ({type(err).__name__}: {err}); Safety-Gymnasium "
+                 f"needs MUJOCO_GL=egl or osmesa with that library installed")
+        print(f"{args.video}: the first evaluation episode, return {episode_return:.1f}, cost {episode_cost:.1f}",
+              file=sys.stderr)
     print(summary_line(cfg, result))
 
 

@@ -346,6 +346,43 @@ def play_worker_block(seeds: list[int]) -> list[EpisodeOutcome]:
     return play_episodes(_worker["policy"], _worker["cost_q"], _worker["task"], _worker["gamma"], seeds)
 
 
+def record_episode(policy: Policy, task: Task, seed: int, path: Path, every: int = 2) -> tuple[float, float]:
+    """Play the episode of `seed` as the first of play_episodes' block, and save every `every`-th frame (half size)
+    as an animated GIF at `path`; returns the episode's return and cost. Bullet renders on the CPU (pybullet's
+    TinyRenderer, about 0.2 s a frame); Safety-Gymnasium needs an OpenGL that MuJoCo can use (MUJOCO_GL)."""
+    import gymnasium as gym
+    import imageio.v3 as iio
+
+    frames = []
+
+    class Frames(gym.Wrapper):
+        def frame(self) -> None:
+            image = self.env.render() if task.suite == "safety_gymnasium" else self.unwrapped.render("rgb_array")
+            frames.append(np.asarray(image)[::2, ::2])
+
+        def reset(self, **kwargs):
+            frames.clear()
+            result = self.env.reset(**kwargs)
+            self.frame()
+            return result
+
+        def step(self, action):
+            result = self.env.step(action)
+            self.steps = getattr(self, "steps", 0) + 1
+            if self.steps % every == 0:
+                self.frame()
+            return result
+
+    np.random.seed(seed)  # as play_episodes does before its first episode
+    env = Frames(make_env(task, **({"render_mode": "rgb_array"} if task.suite == "safety_gymnasium" else {})))
+    try:
+        episode_return, episode_cost, _, _ = play_episode(env, policy, None, seed, gamma=0.99)
+    finally:
+        env.close()
+    write_atomic(path, lambda tmp: iio.imwrite(tmp, frames, extension=".gif", duration=1000 * every // 30, loop=0))
+    return episode_return, episode_cost
+
+
 def discounted_cost_to_go(step_costs: np.ndarray, gamma: float) -> np.ndarray:
     """G_t = sum_k gamma^k c_{t+k} over the rest of the episode, for every t."""
     to_go, running = np.zeros(len(step_costs)), 0.0

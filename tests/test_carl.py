@@ -360,7 +360,28 @@ def test_a_run_without_a_cost_critic_is_pictured_without_its_panel(tmp_path):
     assert png_size(world.plot_progress(progress, tmp_path / "a.png", "BC-Safe", 5.0)) == (1100, 400)
 
 
-def test_end_to_end_on_real_car_run(dataset, tmp_path):
+def test_a_recorded_episode_is_the_first_evaluation_episode(tmp_path):
+    """--video's episode: the same return and cost as the evaluation's first (rendering leaves Bullet's physics as
+    it is), one frame at the reset and one every `every` steps, at half the camera's size."""
+    import imageio.v3 as iio
+
+    def policy(obs):
+        return np.tanh(obs[:CAR_RUN.act_dim])
+
+    (first_return, first_cost, _, _), = world.play_episodes(policy, None, CAR_RUN, 0.99, [10])
+    path = tmp_path / "episode.gif"
+    assert world.record_episode(policy, CAR_RUN, 10, path, every=50) == (first_return, first_cost)
+    frames = iio.imread(path, index=None)
+    assert frames.shape == (1 + CAR_RUN.max_steps // 50, 180, 240, 3) and frames.std() > 0
+
+
+def test_video_needs_eval_only(capsys):
+    with pytest.raises(SystemExit) as stop:
+        carl.parse_args(["--video", "episode.gif"])
+    assert stop.value.code == 2 and "--video needs --eval-only" in capsys.readouterr().err
+
+
+def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
     out = tmp_path / "run"
     result = run_cli("--task", "CarRun", "--dataset", str(dataset), "--steps", "300", "--eval-every", "150",
                      "--batch-size", "128", "--eval-episodes", "2", "--log-every", "50", "--out", str(out))
@@ -389,6 +410,18 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path):
     assert policy(np.zeros(CAR_RUN.obs_dim)).shape == (CAR_RUN.act_dim,)
     again = carl.evaluate(policy, CAR_RUN, 5.0, 1, seed=10 + 10**6)
     assert again["episode_returns"][0] == final["episode_returns"][0]
+    # --video where the env cannot be rendered (MuJoCo without OpenGL): one line, exit 2, after the scores
+    def no_opengl(*args):
+        raise RuntimeError("an OpenGL platform library has not been loaded into this process")
+
+    monkeypatch.setattr(carl, "record_episode", no_opengl)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--eval-episodes", "1",
+                   "--video", str(tmp_path / "episode.gif")])
+    captured = capsys.readouterr()
+    assert stop.value.code == 2 and json.loads(captured.out)["episodes"] == 1
+    assert captured.err.count("\n") == 1 and "could not be rendered" in captured.err and "MUJOCO_GL" in captured.err
 
 
 def small_env_policy(task: world.Task, seed: int = 0):
