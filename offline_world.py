@@ -4,7 +4,7 @@ DSRL's scores, and the small helpers every script shares.
     tasks      the task table with DSRL's constants (dsrl/infos.py), DSRL's names (OfflineCarRun-v0)
     envs       Bullet-Safety-Gym and Safety-Gymnasium (through safety_gymnasium_compat) with DSRL's episode length
     data       DSRL's hdf5 layout: where files are, reading and checking them, writing them, episodes
-    rollouts   playing a policy on the real env and scoring it as DSRL does
+    rollouts   playing a policy on the real env and scoring it as DSRL does; an episode as a GIF
     helpers    atomic writes, one-line CLI errors, options from a dataclass, SIGTERM as an exception, the dual
                step of a Lagrangian, the progress.csv log and its picture
 
@@ -362,13 +362,14 @@ def record_episode(policy: Policy, task: Task, seed: int, path: Path, every: int
 
         def reset(self, **kwargs):
             frames.clear()
+            self.steps = 0
             result = self.env.reset(**kwargs)
             self.frame()
             return result
 
         def step(self, action):
             result = self.env.step(action)
-            self.steps = getattr(self, "steps", 0) + 1
+            self.steps += 1
             if self.steps % every == 0:
                 self.frame()
             return result
