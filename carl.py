@@ -901,7 +901,11 @@ def policy_from_checkpoint(state: dict, device: str) -> EnvPolicy:
     cfg = Config(**state["config"])
     task = get_task(cfg.task)
     actor = BACKBONES[cfg.backbone].actor_class(task.obs_dim, task.act_dim, cfg.hidden).to(device)
-    actor.load_state_dict(state["actor"])
+    try:
+        actor.load_state_dict(state["actor"])
+    except RuntimeError:  # osrl_baselines.py's runs keep OSRL's own networks, which need the run's data to rebuild
+        raise ValueError(f"it holds a {cfg.learner} policy, not one of carl.py's or baselines.py's actors; an OSRL "
+                         f"run's scores are in its eval.json and progress.csv") from None
     return make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(device))
 
 
@@ -912,7 +916,10 @@ def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
         policy = carl.load_policy("runs/CarRun/carl_seed10/checkpoint.pt")
         action = policy(obs)
     """
-    return policy_from_checkpoint(load_checkpoint(Path(checkpoint)), device)
+    try:
+        return policy_from_checkpoint(load_checkpoint(Path(checkpoint)), device)
+    except ValueError as err:
+        raise ValueError(f"{checkpoint}: {err}") from None
 
 
 def eval_only(args: argparse.Namespace) -> None:
@@ -922,7 +929,10 @@ def eval_only(args: argparse.Namespace) -> None:
     task = get_task(cfg.task)
     if env_missing(task):
         fail(env_missing(task))
-    policy = policy_from_checkpoint(state, args.device)
+    try:
+        policy = policy_from_checkpoint(state, args.device)
+    except ValueError as err:
+        fail(f"{args.checkpoint}: {err}")
     cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
     result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, workers=cfg.eval_workers)
     print(json.dumps(result))

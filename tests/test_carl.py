@@ -375,6 +375,21 @@ def test_a_recorded_episode_is_the_first_evaluation_episode(tmp_path):
     assert frames.shape == (1 + CAR_RUN.max_steps // 50, 180, 240, 3) and frames.std() > 0
 
 
+def test_a_checkpoint_of_an_osrl_run_is_refused_in_one_line(tmp_path, capsys):
+    """osrl_baselines.py's runs keep OSRL's networks (here a stand-in of CPQ's keys): load_policy says what the
+    checkpoint holds, and --eval-only says it in one line with exit 2, instead of a state_dict traceback."""
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"config": dataclasses.asdict(carl.Config(learner="cpq")),
+                "actor": {"policy.net.0.weight": torch.zeros(2)},
+                "obs_mean": np.zeros(CAR_RUN.obs_dim), "obs_std": np.ones(CAR_RUN.obs_dim)}, path)
+    with pytest.raises(ValueError, match="holds a cpq policy"):
+        carl.load_policy(path)
+    with pytest.raises(SystemExit) as stop:
+        carl.main(["--eval-only", "--checkpoint", str(path)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and "holds a cpq policy" in err
+
+
 def test_video_needs_eval_only(capsys):
     with pytest.raises(SystemExit) as stop:
         carl.parse_args(["--video", "episode.gif"])
