@@ -1056,6 +1056,10 @@ def main(argv=None) -> None:
         failed = run_sweep(jobs, args.ray, args.workers, args.gpus_per_run) if jobs else []
         if failed:
             print(f"{len(failed)} runs failed; rerun to retry them", file=sys.stderr)
+    elif args.merge:  # a merged report may go to a new folder
+        root.mkdir(parents=True, exist_ok=True)
+    elif not root.is_dir():
+        world.fail(f"--out {root}: no such folder; --report reads the finished runs of a sweep there", "sweep.py")
     rows = write_results(root, note, args.merge, args.short, args.paper_table)
     if args.export:
         print(f"{export_runs(root, args.export)} runs copied to {args.export}", file=sys.stderr)

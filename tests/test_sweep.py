@@ -373,8 +373,11 @@ def test_report_merges_other_machines_results_one_dataset_per_task(tmp_path, cap
     assert [(r["method"], r["seed"], r["dataset_sha256"]) for r in merged] == [
         ("CARL", 10, "aaa"), ("TD3-BC", 20, "aaa"), ("CARL-unsafe-data", 10, "ddd")]
 
-    out = tmp_path / "runs"
-    out.mkdir()
+    out = tmp_path / "runs"  # a merged report makes its folder; a plain one needs the sweep's
+    with pytest.raises(SystemExit) as stop:
+        sweep.main(["--report", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and "no such folder" in err and not out.exists()
     sweep.main(["--report", "--out", str(out), "--merge", str(other_csv)])
     ball = next(l for l in (out / "safety.md").read_text().splitlines() if l.startswith("| BallRun"))
     assert ball.endswith("| 940 | 26 .. 1300 (26 .. 1327) | 25% |")
