@@ -964,6 +964,9 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         if not (out / "checkpoint.pt").is_file():
             fail(f"{out}: no checkpoint.pt to resume from")
         state = load_checkpoint(out / "checkpoint.pt")
+        if args.steps is not None and args.steps < state["step"]:
+            fail(f"--steps {args.steps} is below the {state['step']} updates {out} has done; --resume may extend a "
+                 f"run, not shorten it")
         saved = state["config"]  # the run's own settings; where it runs (device, threads) and --steps may change
         cfg = Config(**(saved | {"device": args.device, "steps": args.steps or saved["steps"],
                                  "threads": args.threads or saved["threads"]}))

@@ -556,6 +556,18 @@ def test_a_run_saved_under_an_earlier_option_name_resumes(dataset, tmp_path):
     assert [int(r["step"]) for r in read_progress(tmp_path / "old")] == [50, 100]
 
 
+def test_resume_refuses_to_shorten_a_run(dataset, tmp_path, capsys):
+    out = tmp_path / "run"
+    carl.main(["--dataset", str(dataset), "--eval-every", "1000", *SMALL, "--steps", "50", "--out", str(out)])
+    config = (out / "config.json").read_text()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        carl.main(["--resume", str(out), "--steps", "20"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and "--steps 20 is below the 50 updates" in err
+    assert (out / "config.json").read_text() == config  # the run's record is left as it was
+
+
 def test_same_seed_same_numbers_other_seed_differs(dataset, tmp_path):
     common = ["--dataset", str(dataset), "--steps", "100", "--eval-every", "1000", *SMALL]
     for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
