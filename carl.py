@@ -958,7 +958,11 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
     """The command line. baselines.py calls it with its own learners (then --method picks one)."""
     args = parse_args(argv, learners, *([description] if description else []), unused=unused)
     if args.eval_only:
-        return eval_only(args)
+        try:
+            return eval_only(args)
+        except KeyboardInterrupt:
+            print("\ninterrupted; the evaluation did not finish and wrote nothing", file=sys.stderr)
+            raise SystemExit(130)
     if args.resume:
         out = Path(args.resume)
         if not (out / "checkpoint.pt").is_file():

@@ -556,10 +556,19 @@ def test_a_run_saved_under_an_earlier_option_name_resumes(dataset, tmp_path):
     assert [int(r["step"]) for r in read_progress(tmp_path / "old")] == [50, 100]
 
 
-def test_resume_refuses_to_shorten_a_run(dataset, tmp_path, capsys):
+def test_resume_refuses_to_shorten_a_run_and_eval_only_stops_cleanly_on_ctrl_c(dataset, tmp_path, capsys,
+                                                                                monkeypatch):
     out = tmp_path / "run"
     carl.main(["--dataset", str(dataset), "--eval-every", "1000", *SMALL, "--steps", "50", "--out", str(out)])
     config = (out / "config.json").read_text()
+    def ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(carl, "evaluate", ctrl_c)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--video", str(tmp_path / "e.gif")])
+    assert stop.value.code == 130 and "interrupted" in capsys.readouterr().err and not (tmp_path / "e.gif").exists()
     capsys.readouterr()
     with pytest.raises(SystemExit) as stop:
         carl.main(["--resume", str(out), "--steps", "20"])
