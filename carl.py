@@ -879,6 +879,8 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
         p.error("--eval-only needs --checkpoint PATH")
     if args.video and not args.eval_only:
         p.error("--video needs --eval-only --checkpoint PATH")
+    if args.video and not Path(args.video).resolve().parent.is_dir():
+        p.error(f"--video {args.video}: no such folder to write it in")
     return args
 
 

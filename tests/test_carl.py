@@ -390,10 +390,13 @@ def test_a_checkpoint_of_an_osrl_run_is_refused_in_one_line(tmp_path, capsys):
     assert stop.value.code == 2 and err.count("\n") == 1 and "holds a cpq policy" in err
 
 
-def test_video_needs_eval_only(capsys):
+def test_video_needs_eval_only_and_a_folder_to_go_in(tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         carl.parse_args(["--video", "episode.gif"])
     assert stop.value.code == 2 and "--video needs --eval-only" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:  # refused before the evaluation, not after it
+        carl.parse_args(["--eval-only", "--checkpoint", "c.pt", "--video", str(tmp_path / "none" / "e.gif")])
+    assert stop.value.code == 2 and "no such folder" in capsys.readouterr().err
 
 
 def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
