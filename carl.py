@@ -23,6 +23,7 @@ import copy
 import dataclasses
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -984,6 +985,10 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         state = None
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+        if cfg.threads > len(os.sched_getaffinity(0)):
+            print(f"warning: --threads {cfg.threads} on {len(os.sched_getaffinity(0))} CPU cores: torch's threads "
+                  f"then wait on each other and a run crawls; one thread per core, all runs together",
+                  file=sys.stderr)
     task = get_task(cfg.task)
     if env_missing(task):  # before any data is built or loaded: training evaluates on the env
         fail(env_missing(task))

@@ -563,6 +563,13 @@ def test_resume_refuses_to_shorten_a_run_and_eval_only_stops_cleanly_on_ctrl_c(d
                                                                                 monkeypatch):
     out = tmp_path / "run"
     carl.main(["--dataset", str(dataset), "--eval-every", "1000", *SMALL, "--steps", "50", "--out", str(out)])
+    assert "warning: --threads" not in capsys.readouterr().err  # SMALL's one thread
+    monkeypatch.setattr(carl.os, "sched_getaffinity", lambda pid: {0})  # a one-core machine: two threads are many
+    threads = torch.get_num_threads()
+    carl.main(["--resume", str(out), "--threads", "2"])
+    torch.set_num_threads(threads)
+    assert "warning: --threads 2 on 1 CPU cores" in capsys.readouterr().err
+    monkeypatch.undo()
     config = (out / "config.json").read_text()
     def ctrl_c(*args, **kwargs):
         raise KeyboardInterrupt
