@@ -559,32 +559,44 @@ def test_a_run_saved_under_an_earlier_option_name_resumes(dataset, tmp_path):
     assert [int(r["step"]) for r in read_progress(tmp_path / "old")] == [50, 100]
 
 
-def test_resume_refuses_to_shorten_a_run_and_eval_only_stops_cleanly_on_ctrl_c(dataset, tmp_path, capsys,
-                                                                                monkeypatch):
+@pytest.fixture
+def finished_run(dataset, tmp_path, capsys):
+    """A finished 50-update run on the tiny dataset (one thread), and what it printed on stderr."""
     out = tmp_path / "run"
     carl.main(["--dataset", str(dataset), "--eval-every", "1000", *SMALL, "--steps", "50", "--out", str(out)])
-    assert "warning: --threads" not in capsys.readouterr().err  # SMALL's one thread
-    monkeypatch.setattr(carl.os, "sched_getaffinity", lambda pid: {0})  # a one-core machine: two threads are many
-    threads = torch.get_num_threads()
-    carl.main(["--resume", str(out), "--threads", "2"])
-    torch.set_num_threads(threads)
-    assert "warning: --threads 2 on 1 CPU cores" in capsys.readouterr().err
-    monkeypatch.undo()
-    config = (out / "config.json").read_text()
-    def ctrl_c(*args, **kwargs):
-        raise KeyboardInterrupt
+    return out, capsys.readouterr().err
 
-    monkeypatch.setattr(carl, "evaluate", ctrl_c)
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as stop:
-        carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--video", str(tmp_path / "e.gif")])
-    assert stop.value.code == 130 and "interrupted" in capsys.readouterr().err and not (tmp_path / "e.gif").exists()
-    capsys.readouterr()
+
+def test_resume_refuses_to_shorten_a_run(finished_run, capsys):
+    out, _ = finished_run
+    config = (out / "config.json").read_text()
     with pytest.raises(SystemExit) as stop:
         carl.main(["--resume", str(out), "--steps", "20"])
     err = capsys.readouterr().err
     assert stop.value.code == 2 and err.count("\n") == 1 and "--steps 20 is below the 50 updates" in err
     assert (out / "config.json").read_text() == config  # the run's record is left as it was
+
+
+def test_more_threads_than_cores_are_warned_of(finished_run, capsys, monkeypatch):
+    out, printed = finished_run
+    assert "warning: --threads" not in printed  # SMALL's one thread
+    monkeypatch.setattr(carl.os, "sched_getaffinity", lambda pid: {0})  # a one-core machine: two threads are many
+    threads = torch.get_num_threads()
+    carl.main(["--resume", str(out), "--threads", "2"])
+    torch.set_num_threads(threads)
+    assert "warning: --threads 2 on 1 CPU cores" in capsys.readouterr().err
+
+
+def test_eval_only_stopped_by_ctrl_c_says_so_and_writes_nothing(finished_run, tmp_path, capsys, monkeypatch):
+    out, _ = finished_run
+
+    def ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(carl, "evaluate", ctrl_c)
+    with pytest.raises(SystemExit) as stop:
+        carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--video", str(tmp_path / "e.gif")])
+    assert stop.value.code == 130 and "interrupted" in capsys.readouterr().err and not (tmp_path / "e.gif").exists()
 
 
 def test_same_seed_same_numbers_other_seed_differs(dataset, tmp_path):
