@@ -985,10 +985,10 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         state = None
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-        if cfg.threads > len(os.sched_getaffinity(0)):
-            print(f"warning: --threads {cfg.threads} on {len(os.sched_getaffinity(0))} CPU cores: torch's threads "
-                  f"then wait on each other and a run crawls; one thread per core, all runs together",
-                  file=sys.stderr)
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1  # Linux
+        if cfg.threads > cores:
+            print(f"warning: --threads {cfg.threads} on {cores} CPU cores: torch's threads then wait on each other "
+                  f"and a run crawls; one thread per core, all runs together", file=sys.stderr)
     task = get_task(cfg.task)
     if env_missing(task):  # before any data is built or loaded: training evaluates on the env
         fail(env_missing(task))

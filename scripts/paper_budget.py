@@ -12,8 +12,8 @@
 Every run is one job of sweep.py's Ray pool, taken in this order whenever one of the two workers is free, so no
 core waits for the other's stage to end. A run whose task has no dataset yet builds it first (collect.py, its 2
 learners one after the other on the job's one core: the same file as side by side), under a lock, so that the
-task's other runs wait for that one build. Close verdicts are looked up
-again once a round of jobs is done: a close seed 10 that lands in one round gets its seeds 20 and 30 in the next.
+task's other runs wait for that one build. Close verdicts are looked up again once a round of jobs is done: a close
+seed 10 that lands in one round gets its seeds 20 and 30 in the next.
 Shorter runs go before longer ones where the order is free: a machine here may not outlive a session (about 3 h),
 and a run's checkpoint does not outlive its machine, so a 200k run (about 1.5 h) can land where a 400k one cannot.
 
