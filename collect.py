@@ -407,8 +407,9 @@ def collect_episodes(cfg: CollectConfig, progress: bool = True, partial: Path | 
     try:
         while waiting or running:
             while waiting and len(running) < (parallel or cfg.workers):
-                running.add(waiting[0])
-                procs[waiting.pop(0)].start()
+                learner = waiting.pop(0)
+                procs[learner].start()
+                running.add(learner)
             try:
                 message = outbox.get(timeout=5)
             except queue.Empty:
