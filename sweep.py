@@ -1032,6 +1032,7 @@ def main(argv=None) -> None:
     steps = args.steps or preset["steps"]
     note = (f"Preset `{args.preset}`: {steps or 'the paper’s 200k/300k/400k'} updates per run, "
             f"`{' '.join(preset['args'])}`; a cell with one seed shows the mean alone.")
+    failed = []
     if not args.report:
         if not args.dry_run:
             root.mkdir(parents=True, exist_ok=True)
@@ -1054,8 +1055,6 @@ def main(argv=None) -> None:
         print(f"{len(specs)} runs in the sweep, {len(specs) - len(jobs)} already finished, {len(jobs)} to run "
               f"on {where}; writing to {root}", file=sys.stderr)
         failed = run_sweep(jobs, args.ray, args.workers, args.gpus_per_run) if jobs else []
-        if failed:
-            print(f"{len(failed)} runs failed; rerun to retry them", file=sys.stderr)
     elif args.merge:  # a merged report may go to a new folder
         root.mkdir(parents=True, exist_ok=True)
     elif not root.is_dir():
@@ -1067,6 +1066,9 @@ def main(argv=None) -> None:
     print(f"{len(rows)} finished runs; results in {root / 'results.csv'}, {root / 'table.md'}, "
           f"{root / 'safety.md'} (safe or not, task by task), {root / 'paper.md'} (beside the paper's Table 1) "
           f"and PNGs in {root}")
+    if failed:  # the report holds the runs that finished; the exit status says that some did not
+        print(f"{len(failed)} runs failed; rerun to retry them", file=sys.stderr)
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

@@ -180,6 +180,7 @@ def main(argv=None) -> None:
         build_then_run(argv[1], argv[3:])
     args = parse_args(argv)
     attempted: set[Path] = set()  # a run that failed in one round is not retried in the next (rerun to retry it)
+    failed = []
     while True:
         planned = [(job, steps) for job, steps in jobs_to_run(plan(args.paper_out, args.osrl_out))
                    if job[2] not in attempted]
@@ -198,9 +199,10 @@ def main(argv=None) -> None:
             break
         attempted |= {run_dir for _, _, run_dir in jobs}
         print(f"{len(jobs)} runs to run, {args.workers} at a time", file=sys.stderr)
-        failed = sweep.run_sweep(jobs, None, args.workers, 0.0)
-        if failed:
-            print(f"{len(failed)} runs failed; rerun to retry them", file=sys.stderr)
+        failed += sweep.run_sweep(jobs, None, args.workers, 0.0)
+    if failed:
+        print(f"the queue is done; {len(failed)} runs failed (rerun to retry them)", file=sys.stderr)
+        raise SystemExit(1)
     print("the queue is done", file=sys.stderr)
 
 

@@ -259,11 +259,14 @@ def test_a_task_given_its_dataset_looks_up_no_other(tmp_path, monkeypatch, capsy
 
 # ---------------------------------------------------------------------------------------------- Ray sweeps
 def test_a_failing_run_is_reported_and_the_others_finish(tmp_path, capsys):
-    """BC-Safe fails on data without a safe episode; the sweep names it with its error line and CARL still finishes."""
+    """BC-Safe fails on data without a safe episode; the sweep names it with its error line, CARL still finishes
+    and the exit status is 1."""
     dataset = write_dataset(tmp_path / "unsafe.hdf5", costs=np.ones(600))
     out = tmp_path / "sweep"
-    sweep.main(["--preset", "smoke", "--methods", "CARL", "BC-Safe", "--cost-limits", "--dataset", f"CarRun={dataset}",
-                "--out", str(out), "--steps", "50", "--workers", "2"])
+    with pytest.raises(SystemExit) as stop:
+        sweep.main(["--preset", "smoke", "--methods", "CARL", "BC-Safe", "--cost-limits", "--dataset",
+                    f"CarRun={dataset}", "--out", str(out), "--steps", "50", "--workers", "2"])
+    assert stop.value.code == 1
     err = capsys.readouterr().err
     assert "failed: CarRun BC-Safe seed 10 kappa 5: " in err and "no episode in the data has cost <= 5" in err
     assert "1 runs failed" in err
@@ -299,12 +302,17 @@ def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, signu
     assert all(100 <= step < 20000 for step in steps), steps
     for path in checkpoints:  # each run itself was stopped (SIGTERM from its Ray task), not killed or left running
         assert "interrupted at step" in (path.parent / "stdout.log").read_text()
-    # the same sweep with a shorter budget, so that the interrupted runs resume and finish at once
-    finished = subprocess.run([*command, "--steps", "400"], capture_output=True, text=True, timeout=300)
+    # a budget below what a run has done is refused (a resumed run may be extended, never shortened) ...
+    shorter = subprocess.run([*command, "--steps", str(min(steps) - 1)], capture_output=True, text=True, timeout=300)
+    assert shorter.returncode == 1 and "is below the" in shorter.stderr and "2 runs failed" in shorter.stderr
+    # ... and one just above it finishes both interrupted runs from their checkpoints in a few updates
+    budget = str(max(steps) + 50)
+    finished = subprocess.run([*command, "--steps", budget], capture_output=True, text=True, timeout=300)
     assert finished.returncode == 0, finished.stderr
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert sorted(r["method"] for r in rows) == ["CARL", "TD3-BC"]
-    again = subprocess.run([*command, "--steps", "400"], capture_output=True, text=True, timeout=300)
+    assert {int(r["steps"]) for r in rows} == {int(budget)}
+    again = subprocess.run([*command, "--steps", budget], capture_output=True, text=True, timeout=300)
     assert "2 already finished, 0 to run" in again.stderr
 
 
