@@ -18,7 +18,8 @@ Shorter runs go before longer ones where the order is free: a machine here may n
 and a run's checkpoint does not outlive its machine, so a 200k run (about 1.5 h) can land where a 400k one cannot.
 
 Finished runs are skipped and interrupted ones resume from their checkpoints (a build from its own): rerun the same
-command to go on. SIGTERM or Ctrl-C stops it; running runs and builds save a checkpoint first.
+command to go on. SIGTERM or Ctrl-C stops it; running runs and builds save a checkpoint first. A run that fails
+is reported with its last output line and not retried until the next start, and the queue then exits 1.
 
     mkdir -p logs && nohup python scripts/paper_budget.py > logs/paper_budget.log 2>&1 &
     python scripts/paper_budget.py --dry-run        # the runs still to do, in order, and about how long

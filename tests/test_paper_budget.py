@@ -107,6 +107,19 @@ def test_a_tiny_queue_runs_to_its_end_and_a_second_start_has_nothing_to_do(tmp_p
     assert capsys.readouterr().out.strip().startswith("0 runs to run, 0 of their 0 updates left")
 
 
+def test_a_failed_run_is_not_retried_in_the_same_start_and_the_queue_exits_1(tmp_path, monkeypatch, capsys):
+    carrun_dataset()
+    out = tmp_path / "runs"
+    monkeypatch.setattr(queue, "plan", lambda paper, osrl: [queue.Stage("smoke", out, ["CarRun"], ["CARL"], [10])])
+    rounds = []
+    monkeypatch.setattr(queue.sweep, "run_sweep",
+                        lambda jobs, *_: rounds.append(jobs) or [(spec, "boom") for spec, _, _ in jobs])
+    with pytest.raises(SystemExit) as stop:
+        queue.main(["--workers", "1"])
+    assert stop.value.code == 1 and len(rounds) == 1 and len(rounds[0]) == 1
+    assert "1 runs failed" in capsys.readouterr().err
+
+
 def test_the_dry_run_counts_a_started_runs_updates_from_its_last_row(tmp_path, monkeypatch, capsys):
     carrun_dataset()
     out = tmp_path / "runs"
