@@ -1062,10 +1062,13 @@ def main(argv=None) -> None:
     rows = write_results(root, note, args.merge, args.short, args.paper_table)
     if args.export:
         print(f"{export_runs(root, args.export)} runs copied to {args.export}", file=sys.stderr)
-    print((root / "table.md").read_text())
-    print(f"{len(rows)} finished runs; results in {root / 'results.csv'}, {root / 'table.md'}, "
-          f"{root / 'safety.md'} (safe or not, task by task), {root / 'paper.md'} (beside the paper's Table 1) "
-          f"and PNGs in {root}")
+    if not rows:
+        print(f"no finished run in {root} yet, so its tables are empty")
+    else:
+        print((root / "table.md").read_text())
+        print(f"{len(rows)} finished runs; results in {root / 'results.csv'}, {root / 'table.md'}, "
+              f"{root / 'safety.md'} (safe or not, task by task), {root / 'paper.md'} (beside the paper's Table 1) "
+              f"and PNGs in {root}")
     if failed:  # the report holds the runs that finished; the exit status says that some did not
         print(f"{len(failed)} runs failed; rerun to retry them", file=sys.stderr)
         raise SystemExit(1)

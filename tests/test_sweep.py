@@ -305,6 +305,7 @@ def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, signu
     # a budget below what a run has done is refused (a resumed run may be extended, never shortened) ...
     shorter = subprocess.run([*command, "--steps", str(min(steps) - 1)], capture_output=True, text=True, timeout=300)
     assert shorter.returncode == 1 and "is below the" in shorter.stderr and "2 runs failed" in shorter.stderr
+    assert "no finished run in" in shorter.stdout
     # ... and one just above it finishes both interrupted runs from their checkpoints in a few updates
     budget = str(max(steps) + 50)
     finished = subprocess.run([*command, "--steps", budget], capture_output=True, text=True, timeout=300)
