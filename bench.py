@@ -1,11 +1,12 @@
-"""Benchmarks: the update's throughput against a plain reference, a profile of it, evaluation's speed and every
-method's speed.
+"""Benchmarks: the update's throughput against a plain reference, a profile of it, evaluation's speed, every
+method's speed and a run's memory.
 
     python bench.py --throughput                           # updates/s of carl.py's update vs a plain one
     python bench.py --profile                              # where 50 CARL updates at batch 512 spend their time
     python bench.py --profile --methods CDT --batches 256  # the same for another method of sweep.py's
     python bench.py --eval-speed --tasks PointGoal2        # evaluation's share of a run, 1 process vs workers
     python bench.py --method-speed --threads 1             # updates/s of each method, and hours per run
+    python bench.py --memory --tasks CarRun AntCircle      # peak memory of a run, small and DSRL-sized data
 
 Run them on a quiet machine (no sweep or build beside them), and compare ratios measured in one run: the
 machines differ (docs/throughput.md). Sweeps and their reports are sweep.py's.
@@ -14,7 +15,10 @@ from __future__ import annotations
 
 import argparse
 import copy
+import os
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -190,11 +194,11 @@ def measure_pair(ours, theirs, seconds: float, rounds: int = 10) -> tuple[float,
     return float(np.median(rates[:, 0])), float(np.median(rates[:, 1])), float(np.median(rates[:, 0] / rates[:, 1]))
 
 
-def synthetic_car_run_data(n: int = 10_000) -> dict[str, np.ndarray]:
-    """Random transitions with CarRun's shapes, in episodes of its 200 steps whose per-step cost rate ranges over
-    0 .. 0.2 (so that some are within kappa, as BC-Safe needs): the speed measurements need shapes, not real data."""
-    task, rng = world.TASKS["CarRun"], np.random.default_rng(0)
-    cost_rate = np.repeat(rng.uniform(0, 0.2, -(-n // task.max_steps)), task.max_steps)[:n]
+def synthetic_data(n: int = 10_000, task: world.Task = world.TASKS["CarRun"]) -> dict[str, np.ndarray]:
+    """Random transitions with the task's shapes (default CarRun's), in episodes of its length whose costs range
+    over 0 .. 40 (so that some are within kappa, as BC-Safe needs): the measurements need shapes, not real data."""
+    rng = np.random.default_rng(0)
+    cost_rate = np.repeat(rng.uniform(0, 40 / task.max_steps, -(-n // task.max_steps)), task.max_steps)[:n]
     timeouts = (np.arange(n) % task.max_steps == task.max_steps - 1) | (np.arange(n) == n - 1)
     data = {"observations": rng.normal(size=(n, task.obs_dim)), "next_observations": rng.normal(size=(n, task.obs_dim)),
             "actions": rng.uniform(-1, 1, (n, task.act_dim)), "rewards": rng.uniform(0, 3, n),
@@ -223,7 +227,7 @@ def timing_cells(devices: list[str], threads: list[int], batches: list[int]):
 
 def throughput(seconds: float, batches: list[int], threads: list[int], devices: list[str],
                backbones: tuple[str, ...] = ("td3bc", "iql")) -> str:
-    task, data = world.TASKS["CarRun"], synthetic_car_run_data()
+    task, data = world.TASKS["CarRun"], synthetic_data()
     lines = ["| device | threads | batch | backbone | carl.py upd/s | reference upd/s | ratio | carl.py GFLOP/s | "
              "matmul peak GFLOP/s | % of peak |", "|---|---|---|---|---|---|---|---|---|---|"]
     for device, thread_column, batch in timing_cells(devices, threads, batches):
@@ -266,7 +270,7 @@ def profile_update(method: str = "CARL", batch: int = 512, updates: int = 50) ->
     missing = method_missing(method)
     if missing:
         return f"{method}: {missing}"
-    run = method_run(method, batch, "cpu", synthetic_car_run_data())
+    run = method_run(method, batch, "cpu", synthetic_data())
     sample = lambda: run.buffer.sample(batch)  # noqa: E731
     for _ in range(min(10, updates)):
         run.learner.update(sample)
@@ -329,7 +333,7 @@ def method_speed(methods: list[str], seconds: float, batches: list[int], threads
     """Updates/s of each method's own update (what one run of it does between evaluations) on CarRun's shapes,
     and what that makes of the updates of a cpu-preset run (15k) and of a paper-budget one (200k), evaluations
     not counted. A method whose library does not import gets a row that says so."""
-    data = synthetic_car_run_data()
+    data = synthetic_data()
     lines = ["| method | device | threads | batch | updates/s | 15k updates (min) | 200k updates (h) |",
              "|---|---|---|---|---|---|---|"]
     for method in methods:
@@ -418,6 +422,83 @@ def evaluation_speed(tasks: list[str], episodes: int = 20, workers: int = 2) -> 
 
 
 
+# ---------------------------------------------------------------------------------------------- memory
+def full_size(task: world.Task) -> int:
+    """Transitions in a DSRL-sized file of the task: its DSRL episode count at full length (an upper bound)."""
+    return task.dsrl_episodes * task.max_steps
+
+
+def peak_memory_mb(command: list[str], log: Path) -> float:
+    """The peak resident memory (MB) of `command`, run to its end as a child process: its VmHWM, read every 20 ms
+    while it runs. Not its ru_maxrss: Linux carries the parent's high-water mark across fork and exec into it, so
+    that would be at least this process's own peak. Where there is no /proc (macOS), ru_maxrss it is (a bound)."""
+    import subprocess
+
+    status = Path(f"/proc/{os.getpid()}/status")
+    if not status.exists():
+        return peak_rss_after_exit(command, log)
+    peak_kb = 0
+    with log.open("w") as stderr:
+        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr)
+        status = Path(f"/proc/{proc.pid}/status")
+        while proc.poll() is None:
+            try:
+                peak_kb = max(peak_kb, next(int(line.split()[1]) for line in status.read_text().splitlines()
+                                            if line.startswith("VmHWM:")))
+            except (OSError, StopIteration):  # it ended between the poll and the read
+                pass
+            time.sleep(0.02)
+    check_exit(command, proc.returncode, log)
+    return peak_kb * 1024 / 1e6
+
+
+def peak_rss_after_exit(command: list[str], log: Path) -> float:
+    import subprocess
+
+    with log.open("w") as stderr:
+        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr)
+        _, status, usage = os.wait4(proc.pid, 0)
+    check_exit(command, os.waitstatus_to_exitcode(status), log)
+    return usage.ru_maxrss * (1 if sys.platform == "darwin" else 1024) / 1e6  # macOS counts bytes, Linux KiB
+
+
+def check_exit(command: list[str], code: int, log: Path) -> None:
+    if code != 0:
+        raise RuntimeError(f"{' '.join(command[1:3])} ... exited {code}: {log.read_text().strip()[-300:]}")
+
+
+def memory_use(tasks: list[str], methods: list[str], sizes: list[int] | None, batch: int = 512) -> str:
+    """Peak resident memory of one run of each method on each task (its shapes, synthetic data): the process that
+    sweep.py starts, with the method's options, 20 updates at `batch`, one evaluation episode on the real env and
+    its checkpoint. `sizes`: transitions in the file (default: 10k, then the task's DSRL size at full length).
+    Host memory only; on a GPU the replay buffer lives on the device instead."""
+    import tempfile
+
+    import sweep
+
+    options = {"args": ["--batch-size", str(batch), "--eval-episodes", "1", "--eval-every", "1000000",
+                        "--log-every", "10", "--checkpoint-every", "1000000"], "mk": 1}
+    lines = ["| task | method | transitions | the data as float32 (MB) | peak resident memory (MB) |",
+             "|---|---|---|---|---|"]
+    with tempfile.TemporaryDirectory() as scratch:
+        for name in tasks:
+            task = world.TASKS[name]
+            for n in sizes or [10_000, full_size(task)]:
+                data = synthetic_data(n, task)
+                data_mb = sum(column.nbytes for column in data.values()) / 1e6
+                path = world.save_dataset(Path(scratch) / f"{name}_{n}.hdf5", data)
+                del data
+                for method in methods:
+                    spec = sweep.RunSpec(name, method, 0, task.cost_limit)
+                    out = Path(scratch) / f"{name}_{n}_{method}"
+                    command = sweep.command_for(spec, options, path, out, steps=20)
+                    peak = peak_memory_mb(command, Path(scratch) / "stderr.log")
+                    lines.append(f"| {name} | {method} | {n:,} | {data_mb:,.0f} | {peak:,.0f} |")
+                    print(lines[-1], flush=True)
+                path.unlink()
+    return "\n".join(lines)
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = world.OneLineErrorParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     job = p.add_mutually_exclusive_group(required=True)
@@ -428,6 +509,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     job.add_argument("--eval-speed", action="store_true", help="time evaluation episodes on --tasks")
     job.add_argument("--method-speed", action="store_true",
                      help="updates/s of each of --methods' own update, and the hours that makes of a run")
+    job.add_argument("--memory", action="store_true",
+                     help="peak resident memory of a run of each of --methods (default: CARL) on each of --tasks, "
+                          "on synthetic files of --transitions")
     p.add_argument("--seconds", type=float, default=5.0,
                    help="--throughput: seconds per implementation and cell, in 10 alternating slices; "
                         "--method-speed: seconds per method and cell (default: 5)")
@@ -435,28 +519,35 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="--throughput, --method-speed, --profile: batch sizes (default: 512 256; --profile: 512)")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2],
                    help="--throughput, --method-speed: CPU thread counts (default: 1 2)")
-    p.add_argument("--tasks", nargs="+", default=["CarRun"], help="--eval-speed: tasks (default: CarRun)")
+    p.add_argument("--tasks", nargs="+", default=["CarRun"], help="--eval-speed, --memory: tasks (default: CarRun)")
+    p.add_argument("--transitions", nargs="+", type=int, default=None,
+                   help="--memory: transitions in the synthetic file (default: 10000, then the task's DSRL episode "
+                        "count at full length)")
     p.add_argument("--methods", nargs="+", default=None,
-                   help=f"--method-speed, --profile: sweep.py's method names (default: {' '.join(SPEED_METHODS)}; "
-                        "--profile: CARL)")
+                   help=f"--method-speed, --profile, --memory: sweep.py's method names (default: "
+                        f"{' '.join(SPEED_METHODS)}; --profile, --memory: CARL)")
     args = p.parse_args(argv)
     args.batches = args.batches or ([512] if args.profile else [512, 256])
-    args.methods = args.methods or (["CARL"] if args.profile else list(SPEED_METHODS))
+    args.methods = args.methods or (["CARL"] if args.profile or args.memory else list(SPEED_METHODS))
     try:
         args.tasks = [world.resolve_task(name) for name in args.tasks]
     except ValueError as err:
         p.error(str(err))
-    if args.method_speed or args.profile:
+    if args.method_speed or args.profile or args.memory:
         import sweep
 
         unknown = sorted(set(args.methods) - set(sweep.METHODS))
         if unknown:
             p.error(f"--methods: unknown {', '.join(unknown)} (sweep.py's are {', '.join(sweep.METHODS)})")
-    if args.seconds <= 0 or min(args.batches) < 1 or min(args.threads) < 1:
-        p.error("--seconds must be > 0, --batches and --threads >= 1")
+    if args.seconds <= 0 or min(args.batches) < 1 or min(args.threads) < 1 or min(args.transitions or [1]) < 1:
+        p.error("--seconds must be > 0, --batches, --threads and --transitions >= 1")
     missing = [world.env_missing(world.TASKS[name]) for name in args.tasks]
-    if args.eval_speed and any(missing):
+    if (args.eval_speed or args.memory) and any(missing):
         world.fail(next(m for m in missing if m), p.prog)
+    if args.memory:
+        unavailable = [method_missing(method) for method in args.methods]
+        if any(unavailable):
+            world.fail(next(m for m in unavailable if m), p.prog)
     return args
 
 
@@ -466,6 +557,8 @@ def main(argv=None) -> None:
         print("\n\n".join(profile_update(method, batch) for method in args.methods for batch in args.batches))
     elif args.eval_speed:
         print(evaluation_speed(args.tasks))
+    elif args.memory:
+        print(memory_use(args.tasks, args.methods, args.transitions))
     else:
         import torch
 

@@ -51,7 +51,7 @@ def test_method_speed_has_a_row_per_method_with_its_run_lengths():
 
 
 def test_synthetic_data_has_episodes_within_and_over_kappa():
-    data = bench.synthetic_car_run_data()
+    data = bench.synthetic_data()
     ends = np.flatnonzero(data["timeouts"])
     assert ends[0] == 199 and ends[-1] == len(data["rewards"]) - 1
     episode_costs = np.add.reduceat(data["costs"], np.r_[0, ends[:-1] + 1])
@@ -64,3 +64,23 @@ def test_method_speed_and_profile_refuse_an_unknown_method(job, capsys):
         bench.parse_args([job, "--methods", "CARL", "NoSuchMethod"])
     assert exit_info.value.code == 2
     assert "NoSuchMethod" in capsys.readouterr().err
+
+
+def test_memory_rows_grow_with_the_data_a_run_holds():
+    """A run of CARL on 300k CarRun transitions (24 MB as float32) peaks above one on 1000 by at least the data,
+    and the runs' peaks are their own, not this process's (800 MB held here while they run)."""
+    held_here = np.ones(100_000_000)
+    table = bench.memory_use(["CarRun"], ["CARL"], [1000, 300_000], batch=64)
+    del held_here
+    rows = [[cell.strip() for cell in line.split("|")[1:-1]] for line in table.splitlines()[2:]]
+    assert [row[:3] for row in rows] == [["CarRun", "CARL", "1,000"], ["CarRun", "CARL", "300,000"]]
+    (_, small), (data_mb, large) = ((float(row[3].replace(",", "")), float(row[4].replace(",", ""))) for row in rows)
+    assert 100 < small < 800 and data_mb == 24 and large > small + data_mb
+
+
+def test_memory_defaults_to_carl_and_refuses_an_empty_file():
+    args = bench.parse_args(["--memory"])
+    assert args.methods == ["CARL"] and args.transitions is None
+    with pytest.raises(SystemExit) as stop:
+        bench.parse_args(["--memory", "--transitions", "0"])
+    assert stop.value.code == 2
