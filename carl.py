@@ -646,14 +646,19 @@ class ReplayBuffer:
     def __init__(self, data: dict[str, np.ndarray], device: torch.device, generator: torch.Generator):
         self.obs_mean, self.obs_std = observation_stats(data)
         tensor = lambda x: torch.as_tensor(x, device=device)  # noqa: E731
-        self.obs = tensor((data["observations"] - self.obs_mean) / self.obs_std)
-        self.next_obs = tensor((data["next_observations"] - self.obs_mean) / self.obs_std)
+        self.obs = tensor(self.normalize(data["observations"]))
+        self.next_obs = tensor(self.normalize(data["next_observations"]))
         self.actions = tensor(data["actions"])
         self.rewards = tensor(data["rewards"])
         self.costs = tensor(data["costs"])
         self.dones = tensor(data["terminals"])  # timeouts are not terminal: the target still bootstraps
         self.generator = generator
         self.size = len(self.rewards)
+
+    def normalize(self, obs: np.ndarray) -> np.ndarray:
+        normalized = obs - self.obs_mean
+        normalized /= self.obs_std  # in place: a run's largest arrays are copied once here, not twice
+        return normalized
 
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
         idx = torch.randint(self.size, (batch_size,), device=self.obs.device, generator=self.generator)
