@@ -420,8 +420,6 @@ def evaluation_speed(tasks: list[str], episodes: int = 20, workers: int = 2) -> 
     return "\n".join(lines)
 
 
-
-
 # ---------------------------------------------------------------------------------------------- memory
 def full_size(task: world.Task) -> int:
     """Transitions in a DSRL-sized file of the task: its DSRL episode count at full length (an upper bound)."""
@@ -434,8 +432,7 @@ def peak_memory_mb(command: list[str], log: Path) -> float:
     that would be at least this process's own peak. Where there is no /proc (macOS), ru_maxrss it is (a bound)."""
     import subprocess
 
-    status = Path(f"/proc/{os.getpid()}/status")
-    if not status.exists():
+    if not Path("/proc/self/status").exists():
         return peak_rss_after_exit(command, log)
     peak_kb = 0
     with log.open("w") as stderr:
