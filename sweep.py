@@ -10,7 +10,8 @@
 
 A sweep runs every (task, method, seed, cost limit) in its own directory under --out, each as a Ray task of
 1 CPU (one torch thread) on a local Ray instance or, with --ray, on a cluster; finished runs are skipped and
-interrupted ones resumed, so rerunning a sweep continues it. Results: results.csv (a row per run), table.md
+interrupted ones resumed, so rerunning a sweep continues it; a run that fails is named with its last output line,
+the others go on, and the sweep exits 1 after its report. Results: results.csv (a row per run), table.md
 (laid out like the paper's Table 1, and with IQL runs (--methods IQL CARL-IQL) Table 2's comparison of the two
 backbones), safety.md (each method safe or not, task by task, beside the data's reward range and safe share),
 paper.md (the verdicts beside the paper's own Table 1 numbers, docs/results/paper_table1.csv) and PNGs. The
