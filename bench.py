@@ -460,8 +460,10 @@ def peak_rss_after_exit(command: list[str], log: Path) -> float:
 
 
 def check_exit(command: list[str], code: int, log: Path) -> None:
+    import sweep
+
     if code != 0:
-        raise RuntimeError(f"{' '.join(command[1:3])} ... exited {code}: {log.read_text().strip()[-300:]}")
+        raise RuntimeError(f"{' '.join(command[1:3])} ... exited {code}: {sweep.last_line(log)}")
 
 
 def memory_use(tasks: list[str], methods: list[str], sizes: list[int] | None, batch: int = 512) -> str:
@@ -555,7 +557,10 @@ def main(argv=None) -> None:
     elif args.eval_speed:
         print(evaluation_speed(args.tasks))
     elif args.memory:
-        print(memory_use(args.tasks, args.methods, args.transitions))
+        try:
+            print(memory_use(args.tasks, args.methods, args.transitions))
+        except RuntimeError as err:  # a run failed: its command and the end of its output
+            world.fail(str(err), "bench.py")
     else:
         import torch
 

@@ -84,3 +84,11 @@ def test_memory_defaults_to_carl_and_refuses_an_empty_file():
     with pytest.raises(SystemExit) as stop:
         bench.parse_args(["--memory", "--transitions", "0"])
     assert stop.value.code == 2
+
+
+def test_a_measured_run_that_fails_is_named_with_its_last_line(tmp_path):
+    import sys
+
+    command = [sys.executable, "-c", "import sys; print('loading'); sys.exit('no such data')"]
+    with pytest.raises(RuntimeError, match="exited 1: no such data$"):
+        bench.peak_memory_mb(command, tmp_path / "stderr.log")
