@@ -432,38 +432,31 @@ def peak_memory_mb(command: list[str], log: Path) -> float:
     that would be at least this process's own peak. Where there is no /proc (macOS), ru_maxrss it is (a bound)."""
     import subprocess
 
-    if not Path("/proc/self/status").exists():
-        return peak_rss_after_exit(command, log)
-    peak_kb = 0
-    with log.open("w") as stderr:
-        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr)
-        status = Path(f"/proc/{proc.pid}/status")
-        while proc.poll() is None:
-            try:
-                peak_kb = max(peak_kb, next(int(line.split()[1]) for line in status.read_text().splitlines()
-                                            if line.startswith("VmHWM:")))
-            except (OSError, StopIteration):  # it ended between the poll and the read
-                pass
-            time.sleep(0.02)
-    check_exit(command, proc.returncode, log)
-    return peak_kb * 1024 / 1e6
-
-
-def peak_rss_after_exit(command: list[str], log: Path) -> float:
-    import subprocess
-
-    with log.open("w") as stderr:
-        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr)
-        _, status, usage = os.wait4(proc.pid, 0)
-    check_exit(command, os.waitstatus_to_exitcode(status), log)
-    return usage.ru_maxrss * (1 if sys.platform == "darwin" else 1024) / 1e6  # macOS counts bytes, Linux KiB
-
-
-def check_exit(command: list[str], code: int, log: Path) -> None:
     import sweep
 
-    if code != 0:
-        raise RuntimeError(f"{' '.join(command[1:3])} ... exited {code}: {sweep.last_line(log)}")
+    with log.open("w") as stderr:
+        proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=stderr)
+        if Path("/proc/self/status").exists():
+            status, peak_kb = Path(f"/proc/{proc.pid}/status"), 0
+            while proc.poll() is None:
+                peak_kb = max(peak_kb, high_water_kb(status))
+                time.sleep(0.02)
+            peak_bytes = peak_kb * 1024
+        else:
+            _, wait_status, usage = os.wait4(proc.pid, 0)
+            proc.returncode = os.waitstatus_to_exitcode(wait_status)
+            peak_bytes = usage.ru_maxrss * (1 if sys.platform == "darwin" else 1024)  # macOS counts bytes
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(command[1:3])} ... exited {proc.returncode}: {sweep.last_line(log)}")
+    return peak_bytes / 1e6
+
+
+def high_water_kb(status: Path) -> int:
+    """VmHWM of a running process's /proc/<pid>/status, in KiB; 0 if it ended before the read."""
+    try:
+        return next(int(line.split()[1]) for line in status.read_text().splitlines() if line.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return 0
 
 
 def memory_use(tasks: list[str], methods: list[str], sizes: list[int] | None, batch: int = 512) -> str:
