@@ -302,19 +302,22 @@ def test_interrupted_sweep_resumes_without_redoing_finished_runs(tmp_path, signu
     assert all(100 <= step < 20000 for step in steps), steps
     for path in checkpoints:  # each run itself was stopped (SIGTERM from its Ray task), not killed or left running
         assert "interrupted at step" in (path.parent / "stdout.log").read_text()
-    # a budget below what a run has done is refused (a resumed run may be extended, never shortened) ...
-    shorter = subprocess.run([*command, "--steps", str(min(steps) - 1)], capture_output=True, text=True, timeout=300)
-    assert shorter.returncode == 1 and "is below the" in shorter.stderr and "2 runs failed" in shorter.stderr
-    assert "no finished run in" in shorter.stdout
-    # ... and one just above it finishes both interrupted runs from their checkpoints in a few updates
+    if signum == "SIGTERM":  # what follows does not depend on the signal: one variant checks it (a sweep is ~10 s)
+        # a budget below what a run has done is refused (a resumed run may be extended, never shortened)
+        shorter = subprocess.run([*command, "--steps", str(min(steps) - 1)], capture_output=True, text=True,
+                                 timeout=300)
+        assert shorter.returncode == 1 and "is below the" in shorter.stderr and "2 runs failed" in shorter.stderr
+        assert "no finished run in" in shorter.stdout
+    # a budget just above the checkpoints finishes both interrupted runs from them in a few updates
     budget = str(max(steps) + 50)
     finished = subprocess.run([*command, "--steps", budget], capture_output=True, text=True, timeout=300)
     assert finished.returncode == 0, finished.stderr
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert sorted(r["method"] for r in rows) == ["CARL", "TD3-BC"]
     assert {int(r["steps"]) for r in rows} == {int(budget)}
-    again = subprocess.run([*command, "--steps", budget], capture_output=True, text=True, timeout=300)
-    assert "2 already finished, 0 to run" in again.stderr
+    if signum == "SIGTERM":
+        again = subprocess.run([*command, "--steps", budget], capture_output=True, text=True, timeout=300)
+        assert "2 already finished, 0 to run" in again.stderr
 
 
 def torch_load_step(path):
