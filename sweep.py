@@ -540,7 +540,7 @@ def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: P
         (root / "paper.md").write_text(paper_table(rows, paper_values))
         plot_paper_costs(root, rows, paper_values)
     plot_all(root, local)
-    for method in ("CARL", "CARL-discounted"):
+    for method in ("CARL", *BUDGET_METHODS):
         plot_cost_over_training(root, method)
     return rows
 

@@ -40,7 +40,8 @@ def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
     sweep.main(argv)
     assert "4 already finished, 0 to run" in capsys.readouterr().err
     assert all(int(r["batch_size"]) == 64 for r in rows)  # the smoke preset's: a row says what budget it had
-    assert (out / "cost_over_training_CARL.png").stat().st_size > 1000
+    for method in ("CARL", "TD3-BC-Lag"):  # a figure for each method of the budget table that ran
+        assert (out / f"cost_over_training_{method}.png").stat().st_size > 1000
     assert "| CarRun | ✓ 0.97 / 0.02 |" in (out / "paper.md").read_text()  # the paper's CARL beside this run
     assert (out / "paper.png").stat().st_size > 1000
     assert not (out / "cost_over_training_CARL-discounted.png").exists()  # no CARL-discounted run, no figure
