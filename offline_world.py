@@ -502,7 +502,11 @@ class DefaultsFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentD
 
 
 class OneLineErrorParser(argparse.ArgumentParser):
-    """Bad arguments give one line on stderr (no usage dump) and exit status 2."""
+    """Bad arguments give one line on stderr (no usage dump) and exit status 2; --version prints the project's."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
 
     def error(self, message: str) -> None:
         fail(f"{message} (see --help)", self.prog)

@@ -112,6 +112,12 @@ def test_bad_option_value_exits_2_with_one_line(option, capsys):
     assert len(lines) == 1 and BAD_OPTIONS[option] in lines[0], lines
 
 
+def test_version_prints_the_projects_version_and_exits_0(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        carl.parse_args(["--version"])
+    assert exit_info.value.code == 0 and capsys.readouterr().out.split()[-1] == world.__version__
+
+
 def test_missing_dataset_file_and_unknown_task_exit_2(tmp_path):
     result = run_cli("--dataset", str(tmp_path / "nope.hdf5"), "--out", str(tmp_path / "run"))
     assert result.returncode == 2 and "no such file" in result.stderr
