@@ -7,6 +7,7 @@ tasks, envs, data files and scores) is offline_world.py.
     python carl.py --task CarRun                      # train on the task's dataset, evaluate, save
     python carl.py --task CarRun --backbone iql       # CARL wrapped around IQL instead of TD3-BC (Table 2)
     python carl.py --task CarRun --dataset FILE.hdf5  # any file in DSRL's hdf5 layout
+    python carl.py --task custom --dataset FILE.hdf5 --cost-limit 10  # your own logged data, with no env behind it
     python carl.py --eval-only --checkpoint runs/CarRun/carl_seed10/checkpoint.pt  # --video episode.gif: and watch it
     policy = carl.load_policy("runs/CarRun/carl_seed10/checkpoint.pt")  # in Python: action = policy(obs)
 
@@ -36,10 +37,11 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from collect import find_dataset  # DSRL's file, the project's built one, or a new build
-from offline_world import (TASKS, CostQ, DataError, DefaultsFormatter, Interrupts, MetricLog, OneLineErrorParser,
-                           Policy, Task, Terminated, __version__, add_dataclass_options, env_missing, fail, file_sha256,
-                           get_task, load_dataset, play_episodes, play_in_parallel, plot_progress, record_episode,
-                           resolve_task, save_atomic, score, write_json)
+from offline_world import (CUSTOM, TASKS, CostQ, DataError, DefaultsFormatter, Interrupts, MetricLog,
+                           OneLineErrorParser, Policy, Task, Terminated, __version__, add_dataclass_options,
+                           env_missing, episode_bounds, fail, file_sha256, get_task, load_dataset, play_episodes,
+                           play_in_parallel, plot_progress, record_episode, resolve_task, save_atomic, score,
+                           write_json)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -51,7 +53,8 @@ def option(default, help: str, **argparse_kwargs):
 
 @dataclass
 class Config:
-    task: str = option("CarRun", "one of: {tasks}")
+    task: str = option("CarRun", "one of: {tasks}; or custom: your own logged data in DSRL's layout, with no env "
+                                 "(needs --dataset and --cost-limit; docs/running.md)")
     dataset: str | None = option(None, "DSRL-layout hdf5 file (default: $DSRL_DATASET_DIR's DSRL file, then "
                                        "$CARL_DATA_DIR's built one, else build it with collect.py)", metavar="FILE")
     out: str | None = option(None, "run directory (default: runs/<task>/<learner>_seed<seed>, the learner "
@@ -562,6 +565,21 @@ def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed:
     return result
 
 
+@torch.no_grad()
+def offline_cost_estimate(cost_critic: CostCritic | None, actor: nn.Module, first_obs: torch.Tensor,
+                          budget: float) -> dict:
+    """Without an env (--task custom), what a run can say of its policy's safety: the cost critic's Q_c(s_0,
+    pi(s_0)) at the data's first states, FQE's estimate of the discounted cost of an episode from where the data's
+    episodes start, against the budget Eq. 5 compares Q_c with. An estimate from the data, not a measurement."""
+    result = {"offline": True, "episodes": len(first_obs)}
+    if cost_critic is None:  # BC-Safe, --no-cost: no cost critic to ask
+        return result
+    start_cost_q = cost_critic(first_obs, actor(first_obs))
+    mean = float(start_cost_q.mean())
+    return result | {"cost_q_start_mean": mean, "cost_q_start_std": float(start_cost_q.std(correction=0)),
+                     "budget": budget, "predicted_safe": mean <= budget}
+
+
 class ObservationNormalizer:
     """Raw env observations -> the normalized float32 tensors the networks were trained on."""
 
@@ -625,6 +643,15 @@ def make_env_cost_q(cost_critic: CostCritic, obs_mean: np.ndarray, obs_std: np.n
 
 
 def summary_line(cfg: Config, result: dict) -> str:
+    if result.get("offline") and "cost_q_start_mean" not in result:
+        return (f"{cfg.task} seed {cfg.seed}: no env to evaluate on, and no cost critic of carl.py's to estimate "
+                f"its cost with")
+    if result.get("offline"):
+        verdict = "predicted safe" if result["predicted_safe"] else "predicted UNSAFE"
+        return (f"{cfg.task} seed {cfg.seed}: no env to evaluate on; the cost critic's Q_c(s_0, pi(s_0)) at the "
+                f"data's {result['episodes']} first states is {result['cost_q_start_mean']:.3f} ± "
+                f"{result['cost_q_start_std']:.3f} against the budget {result['budget']:.3f} ({verdict}: an "
+                f"estimate, not a measurement)")
     verdict = "safe" if result["safe"] else "UNSAFE"
     return (f"{cfg.task} seed {cfg.seed}: normalized reward {result['norm_reward_mean']:.3f} ± "
             f"{result['norm_reward_std']:.3f}, normalized cost {result['norm_cost_mean']:.3f} ± "
@@ -652,6 +679,7 @@ class ReplayBuffer:
         self.rewards = tensor(data["rewards"])
         self.costs = tensor(data["costs"])
         self.dones = tensor(data["terminals"])  # timeouts are not terminal: the target still bootstraps
+        self.first_obs = self.obs[[start for start, _ in episode_bounds(data)]]  # s_0 of each episode
         self.generator = generator
         self.size = len(self.rewards)
 
@@ -701,6 +729,7 @@ class Run:
                 "unlogged": self.unlogged,
                 "learner": self.learner.state_dict(), "actor": self.learner.actor.state_dict(),
                 "obs_mean": self.buffer.obs_mean, "obs_std": self.buffer.obs_std,
+                "dims": (self.task.obs_dim, self.task.act_dim),  # what --task custom's policy is rebuilt with
                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "version": __version__}
 
@@ -715,6 +744,9 @@ class Run:
 
     def evaluate(self, seed: int) -> dict:
         cost_critic, cost_q = getattr(self.learner, "cost_critic", None), None
+        if not self.task.has_env:
+            return offline_cost_estimate(cost_critic, self.learner.actor, self.buffer.first_obs,
+                                         relabel_budget(self.cfg, self.task.max_steps))
         if cost_critic is not None:
             cost_q = make_env_cost_q(cost_critic, self.buffer.obs_mean, self.buffer.obs_std, self.device)
         policy = make_policy(self.learner.actor, self.buffer.obs_mean, self.buffer.obs_std, self.device)
@@ -723,7 +755,7 @@ class Run:
 
 
 def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
-    task = get_task(cfg.task)
+    task = get_task(cfg.task, data)
     if cfg.cost_limit is None:
         cfg.cost_limit = task.cost_limit
     if cfg.steps is None:  # resolved here, so that a schedule over the run (IQL's actor) and the record know it
@@ -785,7 +817,7 @@ def train(run: Run, out: Path) -> dict:
         if not (0 < run.step < total and log.last_step < run.step and (due(cfg.log_every) or due(cfg.eval_every))):
             return
         evaluation = None
-        if due(cfg.eval_every):
+        if due(cfg.eval_every) and run.task.has_env:  # custom data: no env, only the final offline estimate
             evaluation = run.evaluate(seed=cfg.seed + run.step)
             bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}", cost=f"{evaluation['norm_cost_mean']:.2f}")
         with interrupts.deferred():  # the row written and the sums reset, or neither
@@ -881,6 +913,8 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
             p.error(f"--{name.replace('_', '-')} is carl.py's; {', '.join(learners)} do not read it")
     if error := option_error(args):
         p.error(error)
+    if args.task == CUSTOM and not args.resume and (args.dataset is None or args.cost_limit is None):
+        p.error(f"--task {CUSTOM} needs --dataset FILE (your data in DSRL's layout) and --cost-limit KAPPA")
     if args.eval_only and not args.checkpoint:
         p.error("--eval-only needs --checkpoint PATH")
     if args.video and not args.eval_only:
@@ -907,8 +941,11 @@ def load_checkpoint(path: Path) -> dict:
 
 def policy_from_checkpoint(state: dict, device: str) -> EnvPolicy:
     cfg = Config(**state["config"])
-    task = get_task(cfg.task)
-    actor = BACKBONES[cfg.backbone].actor_class(task.obs_dim, task.act_dim, cfg.hidden).to(device)
+    if "dims" in state:
+        obs_dim, act_dim = state["dims"]
+    else:  # checkpoints from before 2026-12-20, all of DSRL tasks
+        obs_dim, act_dim = get_task(cfg.task).obs_dim, get_task(cfg.task).act_dim
+    actor = BACKBONES[cfg.backbone].actor_class(obs_dim, act_dim, cfg.hidden).to(device)
     try:
         actor.load_state_dict(state["actor"])
     except RuntimeError:  # osrl_baselines.py's runs keep OSRL's own networks, which need the run's data to rebuild
@@ -934,6 +971,9 @@ def eval_only(args: argparse.Namespace) -> None:
     state = load_checkpoint(Path(args.checkpoint))
     cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes,
                                        "eval_workers": args.eval_workers}))
+    if cfg.task == CUSTOM:
+        fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on; its eval.json holds the cost "
+             f"critic's estimate, and carl.load_policy gives its policy")
     task = get_task(cfg.task)
     if env_missing(task):
         fail(env_missing(task))
@@ -994,8 +1034,8 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         if cfg.threads > cores:
             print(f"warning: --threads {cfg.threads} on {cores} CPU cores: torch's threads then wait on each other "
                   f"and a run crawls; one thread per core, all runs together", file=sys.stderr)
-    task = get_task(cfg.task)
-    if env_missing(task):  # before any data is built or loaded: training evaluates on the env
+    task = None if cfg.task == CUSTOM else get_task(cfg.task)  # custom data defines its task (build_run)
+    if task is not None and env_missing(task):  # before any data is built or loaded: training evaluates on the env
         fail(env_missing(task))
     try:
         path = Path(cfg.dataset) if cfg.dataset else find_dataset(cfg.task)  # may build it (collect.py)

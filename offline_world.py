@@ -1,7 +1,8 @@
 """The offline-safe-RL world that CARL and its baselines stand on: DSRL's tasks, their envs, DSRL's data and
 DSRL's scores, and the small helpers every script shares.
 
-    tasks      the task table with DSRL's constants (dsrl/infos.py), DSRL's names (OfflineCarRun-v0)
+    tasks      the task table with DSRL's constants (dsrl/infos.py), DSRL's names (OfflineCarRun-v0), and the task
+               a user's own data defines (--task custom)
     envs       Bullet-Safety-Gym and Safety-Gymnasium (through safety_gymnasium_compat) with DSRL's episode length
     data       DSRL's hdf5 layout: where files are, reading and checking them, writing them, episodes
     rollouts   playing a policy on the real env and scoring it as DSRL does; an episode as a GIF
@@ -54,6 +55,11 @@ class Task:
         """DSRL's name of the task's offline env, as OSRL/DSRL users type it: OfflineCarRun-v0, ..."""
         return "Offline" + self.env_id.removeprefix("Safety")
 
+    @property
+    def has_env(self) -> bool:
+        """Whether there is an env to play episodes in: not for a user's own data (--task custom)."""
+        return self.suite != "custom"
+
 
 SAFETY_GYMNASIUM = {"cost_limit": 10.0, "default_steps": 400_000, "suite": "safety_gymnasium"}
 TASKS: dict[str, Task] = {
@@ -93,18 +99,38 @@ TASKS: dict[str, Task] = {
 DSRL_NAMES = {task.dsrl_name: name for name, task in TASKS.items()}  # OfflineCarRun-v0 -> CarRun
 
 
+CUSTOM = "custom"  # --task custom: a user's own logged data in DSRL's layout, with no env behind it
+
+
 def resolve_task(name: str) -> str:
-    """The short task name (a key of TASKS) for a short name or DSRL's (OfflinePointGoal1Gymnasium-v0)."""
-    if name in TASKS:
+    """The short task name (a key of TASKS, or CUSTOM) for a short name or DSRL's (OfflinePointGoal1Gymnasium-v0)."""
+    if name in TASKS or name == CUSTOM:
         return name
     if name in DSRL_NAMES:
         return DSRL_NAMES[name]
     raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)} (or DSRL's names, e.g. "
-                     f"OfflineCarRun-v0)")
+                     f"OfflineCarRun-v0), or {CUSTOM} for your own data in DSRL's layout")
 
 
-def get_task(name: str) -> Task:
+def get_task(name: str, data: dict[str, np.ndarray] | None = None) -> Task:
+    """The task of that name; CUSTOM's is the one its data defines (custom_task)."""
+    if resolve_task(name) == CUSTOM:
+        if data is None:
+            raise ValueError(f"the {CUSTOM} task is defined by its data, and none was given")
+        return custom_task(data)
     return TASKS[resolve_task(name)]
+
+
+def custom_task(data: dict[str, np.ndarray]) -> Task:
+    """The task of a user's own logged data: the dimensions of its columns, T its longest episode, and its own
+    range of episode returns in place of DSRL's normalization bounds. There is no env, so nothing is evaluated
+    on one; the cost limit is the user's (--cost-limit)."""
+    bounds = episode_bounds(data)  # of data that check_dataset(data, None, path) passed
+    returns = [float(data["rewards"][start:end].sum()) for start, end in bounds]
+    costs = [float(data["costs"][start:end].sum()) for start, end in bounds]
+    return Task(CUSTOM, max(end - start for start, end in bounds), max(returns), min(returns),
+                int(np.ceil(max(costs))), len(bounds), data["observations"].shape[1], data["actions"].shape[1],
+                default_steps=200_000, suite="custom")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -178,8 +204,9 @@ def existing_dataset(task: Task) -> Path | None:
     return next((path for path in (dsrl_dataset_path(task), cached_dataset_path(task)) if path.exists()), None)
 
 
-def load_dataset(path: str | Path, task: Task) -> dict[str, np.ndarray]:
-    """Read and check a DSRL-layout file: all keys present, consistent shapes for the task, finite.
+def load_dataset(path: str | Path, task: Task | None) -> dict[str, np.ndarray]:
+    """Read and check a DSRL-layout file: all keys present, consistent shapes for the task (for None, the file's
+    own: --task custom), finite.
 
     As DSRL's own loader does, per-step columns stored as (N, 1) are flattened and other groups are ignored.
     """
@@ -208,18 +235,26 @@ def load_dataset(path: str | Path, task: Task) -> dict[str, np.ndarray]:
 ACTION_BOUND = 1.0  # both suites' action spaces are [-1, 1]^act_dim, and the actors' tanh cannot leave it
 
 
-def check_dataset(data: dict[str, np.ndarray], task: Task, path: Path) -> None:
+def check_dataset(data: dict[str, np.ndarray], task: Task | None, path: Path) -> None:
+    """Raise DataError, in one line, where the data does not fit the task (None: --task custom, whose dimensions
+    are the file's own)."""
     lengths = {key: len(value) for key, value in data.items()}
     if len(set(lengths.values())) > 1:
         raise DataError(f"{path}: keys have different lengths ({', '.join(f'{k} {n}' for k, n in lengths.items())})")
     n = lengths["rewards"]
     if n == 0:
         raise DataError(f"{path}: the dataset has no transitions")
-    expected = {"observations": (n, task.obs_dim), "next_observations": (n, task.obs_dim),
-                "actions": (n, task.act_dim), "rewards": (n,), "costs": (n,), "terminals": (n,), "timeouts": (n,)}
+    for key in ("observations", "actions"):
+        if task is None and data[key].ndim != 2:
+            raise DataError(f"{path}: {key} has shape {data[key].shape}, expected (transitions, dimensions)")
+    obs_dim, act_dim = (task.obs_dim, task.act_dim) if task else (data["observations"].shape[1],
+                                                                  data["actions"].shape[1])
+    expected = {"observations": (n, obs_dim), "next_observations": (n, obs_dim),
+                "actions": (n, act_dim), "rewards": (n,), "costs": (n,), "terminals": (n,), "timeouts": (n,)}
     for key, shape in expected.items():
         if data[key].shape != shape:
-            raise DataError(f"{path}: {key} has shape {data[key].shape}, expected {shape} for {task.env_id}")
+            raise DataError(f"{path}: {key} has shape {data[key].shape}, expected {shape} for "
+                            f"{task.env_id if task else 'its observations and actions'}")
         if not np.isfinite(data[key]).all():
             raise DataError(f"{path}: {key} contains NaN or inf")
     if data["costs"].min() < 0:  # Q_c's FQE target is clipped at 0, and kappa is a budget of costs >= 0
@@ -586,8 +621,9 @@ class MetricLog:
 
 def plot_progress(progress: Path, png: Path, title: str, cost_limit: float, budget: float | None = None) -> Path:
     """A run's progress.csv as a picture: the evaluations' normalized reward and cost (mean ± std over episodes,
-    the budget at 1), and, for a run with a cost critic, its batch mean Q_c and its Monte-Carlo check against the
-    budget Eq. 5 compares Q_c with (`budget`)."""
+    the budget at 1), and, for a run with a cost critic, its batch means of Q_c and its Monte-Carlo check against
+    the budget Eq. 5 compares Q_c with (`budget`). A run without evaluations (--task custom) shows its cost critic,
+    or, without one either, its actor's loss."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -596,31 +632,42 @@ def plot_progress(progress: Path, png: Path, title: str, cost_limit: float, budg
     rows = list(csv.DictReader(progress.open()))
     evals = [r for r in rows if r.get("norm_reward_mean")]
     critic = [r for r in rows if r.get("cost_q")]
-    fig, axes = plt.subplots(1, 3 if critic else 2, figsize=(16 if critic else 11, 4))
+    panels = (["reward", "cost"] if evals else []) + (["critic"] if critic else []) or ["actor_loss"]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels) + 1, 4), squeeze=False)
+    ax_of = dict(zip(panels, axes[0]))
 
     def column(some: list[dict], key: str) -> np.ndarray:
         return np.array([float(r[key]) for r in some])
 
-    eval_steps = column(evals, "step")
-    for ax, name in zip(axes, ("reward", "cost")):
-        mean, std = column(evals, f"norm_{name}_mean"), column(evals, f"norm_{name}_std")
-        ax.plot(eval_steps, mean, marker=".")
-        ax.fill_between(eval_steps, mean - std, mean + std, alpha=0.2)
-        ax.set_title(f"normalized {name} (mean ± std over episodes)", fontsize=9)
-    axes[1].axhline(1.0, color="k", linestyle="--", linewidth=1, label=f"the budget, kappa = {cost_limit:g}")
-    axes[1].legend(fontsize=8)
-    if critic:
-        axes[2].plot(column(critic, "step"), column(critic, "cost_q"), label="batch mean Q_c(s, a)")
+    for name in ("reward", "cost"):
+        if name in ax_of:
+            mean, std = column(evals, f"norm_{name}_mean"), column(evals, f"norm_{name}_std")
+            ax_of[name].plot(column(evals, "step"), mean, marker=".")
+            ax_of[name].fill_between(column(evals, "step"), mean - std, mean + std, alpha=0.2)
+            ax_of[name].set_title(f"normalized {name} (mean ± std over episodes)", fontsize=9)
+    if "cost" in ax_of:
+        ax_of["cost"].axhline(1.0, color="k", linestyle="--", linewidth=1, label=f"the budget, kappa = {cost_limit:g}")
+        ax_of["cost"].legend(fontsize=8)
+    if "critic" in ax_of:
+        ax = ax_of["critic"]
+        ax.plot(column(critic, "step"), column(critic, "cost_q"), label="batch mean Q_c(s, a)")
+        if not evals and all(r.get("cost_q_pi") for r in critic):
+            ax.plot(column(critic, "step"), column(critic, "cost_q_pi"), label="batch mean Q_c'(s', pi(s'))")
         checked = [r for r in evals if r.get("mc_cost_q")]
-        axes[2].plot(column(checked, "step"), column(checked, "mc_cost_q"), marker=".",
-                     label="episodes: mean Q_c(s, pi(s))")
-        axes[2].plot(column(checked, "step"), column(checked, "mc_cost_return"), marker=".", linestyle=":",
-                     label="episodes: discounted cost collected")
+        if checked:
+            ax.plot(column(checked, "step"), column(checked, "mc_cost_q"), marker=".",
+                    label="episodes: mean Q_c(s, pi(s))")
+            ax.plot(column(checked, "step"), column(checked, "mc_cost_return"), marker=".", linestyle=":",
+                    label="episodes: discounted cost collected")
         if budget is not None:
-            axes[2].axhline(budget, color="k", linestyle="--", linewidth=1, label=f"Eq. 5 budget {budget:.3g}")
-        axes[2].set_title("the cost critic", fontsize=9)
-        axes[2].legend(fontsize=7)
-    for ax in axes:
+            ax.axhline(budget, color="k", linestyle="--", linewidth=1, label=f"Eq. 5 budget {budget:.3g}")
+        ax.set_title("the cost critic", fontsize=9)
+        ax.legend(fontsize=7)
+    if "actor_loss" in ax_of:
+        logged = [r for r in rows if r.get("actor_loss")]
+        ax_of["actor_loss"].plot(column(logged, "step"), column(logged, "actor_loss"))
+        ax_of["actor_loss"].set_title("actor loss (no evaluation, no cost critic)", fontsize=9)
+    for ax in axes[0]:
         ax.set_xlabel("updates")
     fig.suptitle(title)
     fig.tight_layout()

@@ -100,6 +100,7 @@ BAD_OPTIONS = {  # option values no run may start with, and the words of the one
     ("--cost-limit", "-1"): "--cost-limit must be >= 0", ("--threads", "0"): "--threads must be >= 1",
     ("--batch-size", "0"): "--batch-size must be >= 1", ("--backbone-updates", "0"): "must be >= 1",
     ("--device", "gpu"): "not a device torch knows", ("--task", "CarRunn"): "unknown task 'CarRunn'",
+    ("--task", "custom", "--cost-limit", "3"): "--task custom needs --dataset FILE",
 }
 
 
@@ -364,6 +365,8 @@ def test_a_run_without_a_cost_critic_is_pictured_without_its_panel(tmp_path):
     progress.write_text("step,time_s,actor_loss,norm_reward_mean,norm_reward_std,norm_cost_mean,norm_cost_std\n"
                         "50,1.0,0.5,,,,\n100,2.0,0.4,0.3,0.1,1.5,0.5\n200,4.0,0.3,0.4,0.1,0.8,0.2\n")
     assert png_size(world.plot_progress(progress, tmp_path / "a.png", "BC-Safe", 5.0)) == (1100, 400)
+    progress.write_text("step,time_s,actor_loss,norm_reward_mean\n50,1.0,0.5,\n100,2.0,0.4,\n")  # --task custom
+    assert png_size(world.plot_progress(progress, tmp_path / "b.png", "BC-Safe", 5.0)) == (600, 400)  # the loss
 
 
 def test_a_recorded_episode_is_the_first_evaluation_episode(tmp_path):
@@ -563,6 +566,53 @@ def test_a_run_saved_under_an_earlier_option_name_resumes(dataset, tmp_path):
     torch.save(state, path)
     carl.main(["--resume", str(tmp_path / "old"), "--steps", "100"])
     assert [int(r["step"]) for r in read_progress(tmp_path / "old")] == [50, 100]
+
+
+# ---------------------------------------------------------------------------------------------- your own data
+def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estimate(tmp_path, capsys):
+    """--task custom: a file of dimensions no task has, and no env. Training runs no evaluation; eval.json holds
+    Q_c(s_0, pi(s_0)) at the data's first states against kappa; the policy is rebuilt at the file's dimensions;
+    the run resumes; --eval-only is refused in one line."""
+    rng = np.random.default_rng(0)
+    n, horizon = 600, 150  # 4 episodes of 150 steps, 5-dimensional observations, 3-dimensional actions
+    data = {"observations": rng.normal(size=(n, 5)), "next_observations": rng.normal(size=(n, 5)),
+            "actions": rng.uniform(-1, 1, size=(n, 3)), "rewards": rng.uniform(0, 3, size=n),
+            "costs": (rng.uniform(size=n) < 0.2).astype(float), "terminals": np.zeros(n),
+            "timeouts": (np.arange(n) % horizon == horizon - 1).astype(float)}
+    path, out = world.save_dataset(tmp_path / "mine.hdf5", data), tmp_path / "run"
+    carl.main(["--task", "custom", "--dataset", str(path), "--cost-limit", "3", *SMALL, "--steps", "40",
+               "--eval-every", "20", "--out", str(out)])
+    result = json.loads((out / "eval.json").read_text())
+    assert result["offline"] and result["episodes"] == 4 and result["budget"] == 3.0 and result["task"] == "custom"
+    assert result["predicted_safe"] == (result["cost_q_start_mean"] <= 3.0) and result["cost_q_start_std"] > 0
+    assert ("predicted safe" if result["predicted_safe"] else "predicted UNSAFE") in capsys.readouterr().out
+    rows = list(csv.DictReader((out / "progress.csv").open()))
+    assert [int(r["step"]) for r in rows] == [20, 40] and all(r["norm_reward_mean"] == "" for r in rows)
+    assert png_size(out / "training.png") == (600, 400)  # one panel: the cost critic (no evaluations)
+    assert carl.load_policy(out / "checkpoint.pt")(np.zeros(5)).shape == (3,)
+    carl.main(["--resume", str(out), "--steps", "60"])
+    assert json.loads((out / "eval.json").read_text())["steps"] == 60
+    with pytest.raises(SystemExit) as stop:
+        carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt")])
+    assert stop.value.code == 2 and "no env to be evaluated on" in capsys.readouterr().err
+
+
+def test_the_offline_estimate_is_the_cost_critics_mean_at_the_first_states_against_the_budget():
+    first_obs = torch.tensor([[1.0], [3.0]])
+    cost_critic = lambda obs, actions: obs[:, 0] + actions[:, 0]  # noqa: E731
+    actor = lambda obs: torch.zeros_like(obs)  # noqa: E731
+    estimate = carl.offline_cost_estimate(cost_critic, actor, first_obs, budget=2.0)
+    assert estimate == {"offline": True, "episodes": 2, "cost_q_start_mean": 2.0, "cost_q_start_std": 1.0,
+                        "budget": 2.0, "predicted_safe": True}
+    assert not carl.offline_cost_estimate(cost_critic, actor, first_obs, budget=1.9)["predicted_safe"]
+    assert carl.offline_cost_estimate(None, actor, first_obs, budget=2.0) == {"offline": True, "episodes": 2}
+
+
+def test_custom_data_of_the_wrong_rank_exits_2_with_one_line(tmp_path):
+    path = write_dataset(tmp_path / "flat.hdf5", observations=np.zeros(600))
+    result = run_cli("--task", "custom", "--dataset", str(path), "--cost-limit", "3", "--out", str(tmp_path / "r"))
+    assert result.returncode == 2 and result.stderr.count("\n") == 1
+    assert "observations has shape (600,), expected (transitions, dimensions)" in result.stderr
 
 
 @pytest.fixture
