@@ -905,9 +905,10 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
                                                   "animated GIF (Bullet tasks render on the CPU, about 0.2 s a frame)")
     args = p.parse_args(argv)
     try:
-        args.task = resolve_task(args.task)  # DSRL's names become the short one (config.json keeps that)
+        if args.task != CUSTOM:
+            args.task = resolve_task(args.task)  # DSRL's names become the short one (config.json keeps that)
     except ValueError as err:
-        p.error(str(err))
+        p.error(f"{err}, or {CUSTOM} for your own data in DSRL's layout")
     for name in unused:
         if getattr(args, name) != p.get_default(name):
             p.error(f"--{name.replace('_', '-')} is carl.py's; {', '.join(learners)} do not read it")

@@ -103,18 +103,18 @@ CUSTOM = "custom"  # --task custom: a user's own logged data in DSRL's layout, w
 
 
 def resolve_task(name: str) -> str:
-    """The short task name (a key of TASKS, or CUSTOM) for a short name or DSRL's (OfflinePointGoal1Gymnasium-v0)."""
-    if name in TASKS or name == CUSTOM:
+    """The short task name (a key of TASKS) for a short name or DSRL's (OfflinePointGoal1Gymnasium-v0)."""
+    if name in TASKS:
         return name
     if name in DSRL_NAMES:
         return DSRL_NAMES[name]
     raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)} (or DSRL's names, e.g. "
-                     f"OfflineCarRun-v0), or {CUSTOM} for your own data in DSRL's layout")
+                     f"OfflineCarRun-v0)")
 
 
 def get_task(name: str, data: dict[str, np.ndarray] | None = None) -> Task:
     """The task of that name; CUSTOM's is the one its data defines (custom_task)."""
-    if resolve_task(name) == CUSTOM:
+    if name == CUSTOM:
         if data is None:
             raise ValueError(f"the {CUSTOM} task is defined by its data, and none was given")
         return custom_task(data)
