@@ -756,6 +756,8 @@ class Run:
 
 def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
     task = get_task(cfg.task, data)
+    if cfg.cost_limit is None and not task.has_env:
+        raise ValueError(f"the {CUSTOM} task has no default cost limit: give one (--cost-limit)")
     if cfg.cost_limit is None:
         cfg.cost_limit = task.cost_limit
     if cfg.steps is None:  # resolved here, so that a schedule over the run (IQL's actor) and the record know it
