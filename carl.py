@@ -548,7 +548,8 @@ def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed:
     """Roll out the deterministic policy; mean and std over episodes of raw and DSRL-normalized scores.
 
     With `cost_q`, also the Monte-Carlo check of FQE: the mean of Q_c(s_t, pi(s_t)) over the visited states
-    against the mean discounted cost the policy collected from them (cut at the episode's end). Episode i is
+    against the mean discounted cost the policy collected from them (cut at the episode's end), and the same at
+    the first states alone. Episode i is
     seeded with seed + i; with `workers` > 1 the episodes are split into that many blocks, each played in a
     fresh env by a worker process.
     """
@@ -562,6 +563,9 @@ def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed:
     if cost_q is not None:
         result["mc_cost_q"] = float(np.concatenate(predicted).mean())
         result["mc_cost_return"] = float(np.concatenate(collected).mean())
+        # the same at the episodes' first states: the check of what --task custom's estimate (at the data's) says
+        result["mc_start_cost_q"] = float(np.mean([episode[0] for episode in predicted]))
+        result["mc_start_cost_return"] = float(np.mean([episode[0] for episode in collected]))
     return result
 
 

@@ -584,7 +584,8 @@ class MetricLog:
 
     FIELDS = ["step", "time_s", "critic_loss", "actor_loss", "q", "cost_loss", "cost_q", "cost_q_pi",
               "cost_q_above_bound", "relabeled", "norm_reward_mean", "norm_reward_std", "norm_cost_mean",
-              "norm_cost_std", "return_mean", "cost_mean", "mc_cost_q", "mc_cost_return"]
+              "norm_cost_std", "return_mean", "cost_mean", "mc_cost_q", "mc_cost_return", "mc_start_cost_q",
+              "mc_start_cost_return"]
 
     def __init__(self, path: Path, resume_step: int, extra_fields: tuple[str, ...] = (),
                  unlogged: tuple[dict, dict] = ({}, {})):

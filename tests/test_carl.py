@@ -419,6 +419,8 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
     expected_reward = (final["return_mean"] - CAR_RUN.return_min) / (CAR_RUN.return_max - CAR_RUN.return_min)
     assert final["norm_reward_mean"] == pytest.approx(expected_reward)
     assert final["norm_cost_mean"] == pytest.approx(final["cost_mean"] / 5.0)
+    assert 0 <= final["mc_start_cost_return"] <= final["cost_mean"]  # discounted from s_0: at most an episode's mean
+    assert final["mc_start_cost_q"] != final["mc_cost_q"]  # at the first states only, not at all visited ones
     rows = read_progress(out)
     assert [int(r["step"]) for r in rows] == [50, 100, 150, 200, 250, 300]
     assert rows[2]["norm_reward_mean"] != "" and rows[-1]["norm_reward_mean"] != ""
