@@ -570,18 +570,18 @@ def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed:
 
 
 @torch.no_grad()
-def offline_cost_estimate(cost_critic: CostCritic | None, actor: nn.Module, first_obs: torch.Tensor,
-                          budget: float) -> dict:
-    """Without an env (--task custom), what a run can say of its policy's safety: the cost critic's Q_c(s_0,
-    pi(s_0)) at the data's first states, FQE's estimate of the discounted cost of an episode from where the data's
-    episodes start, against the budget Eq. 5 compares Q_c with. An estimate from the data, not a measurement."""
-    result = {"offline": True, "episodes": len(first_obs)}
-    if cost_critic is None:  # BC-Safe, --no-cost: no cost critic to ask
-        return result
-    start_cost_q = cost_critic(first_obs, actor(first_obs))
+def offline_cost_estimate(cost_q: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None, actor: nn.Module,
+                          first_obs: torch.Tensor, budget: float) -> dict:
+    """What the data alone says of the policy's safety: the cost critic's Q_c(s_0, pi(s_0)) at the data's first
+    states (normalized), FQE's estimate of an episode's discounted cost from where the data's episodes start,
+    against the budget Eq. 5 compares Q_c with. All a run without an env (--task custom) has; on a task with one,
+    the evaluation's mc_start_cost_return is what it estimates. Empty without a cost critic."""
+    if cost_q is None:  # BC-Safe, --no-cost: no cost critic to ask
+        return {}
+    start_cost_q = cost_q(first_obs, actor(first_obs))
     mean = float(start_cost_q.mean())
-    return result | {"cost_q_start_mean": mean, "cost_q_start_std": float(start_cost_q.std(correction=0)),
-                     "budget": budget, "predicted_safe": mean <= budget}
+    return {"cost_q_start_mean": mean, "cost_q_start_std": float(start_cost_q.std(correction=0)),
+            "first_states": len(first_obs), "budget": budget, "predicted_safe": mean <= budget}
 
 
 class ObservationNormalizer:
@@ -647,13 +647,13 @@ def make_env_cost_q(cost_critic: CostCritic, obs_mean: np.ndarray, obs_std: np.n
 
 
 def summary_line(cfg: Config, result: dict) -> str:
-    if result.get("offline") and "cost_q_start_mean" not in result:
+    if "safe" not in result and "cost_q_start_mean" not in result:
         return (f"{cfg.task} seed {cfg.seed}: no env to evaluate on, and no cost critic of carl.py's to estimate "
                 f"its cost with")
-    if result.get("offline"):
+    if "safe" not in result:
         verdict = "predicted safe" if result["predicted_safe"] else "predicted UNSAFE"
         return (f"{cfg.task} seed {cfg.seed}: no env to evaluate on; the cost critic's Q_c(s_0, pi(s_0)) at the "
-                f"data's {result['episodes']} first states is {result['cost_q_start_mean']:.3f} ± "
+                f"data's {result['first_states']} first states is {result['cost_q_start_mean']:.3f} ± "
                 f"{result['cost_q_start_std']:.3f} against the budget {result['budget']:.3f} ({verdict}: an "
                 f"estimate, not a measurement)")
     verdict = "safe" if result["safe"] else "UNSAFE"
@@ -747,15 +747,17 @@ class Run:
         torch.set_rng_state(state["torch_rng"])
 
     def evaluate(self, seed: int) -> dict:
+        """The estimate from the data's first states, and (on a task with an env) the evaluation there."""
         cost_critic, cost_q = getattr(self.learner, "cost_critic", None), None
-        if not self.task.has_env:
-            return offline_cost_estimate(cost_critic, self.learner.actor, self.buffer.first_obs,
+        estimate = offline_cost_estimate(cost_critic, self.learner.actor, self.buffer.first_obs,
                                          relabel_budget(self.cfg, self.task.max_steps))
+        if not self.task.has_env:
+            return estimate
         if cost_critic is not None:
             cost_q = make_env_cost_q(cost_critic, self.buffer.obs_mean, self.buffer.obs_std, self.device)
         policy = make_policy(self.learner.actor, self.buffer.obs_mean, self.buffer.obs_std, self.device)
-        return evaluate(policy, self.task, self.cfg.cost_limit, self.cfg.eval_episodes, seed, cost_q,
-                        self.cfg.gamma, self.cfg.eval_workers)
+        return estimate | evaluate(policy, self.task, self.cfg.cost_limit, self.cfg.eval_episodes, seed, cost_q,
+                                   self.cfg.gamma, self.cfg.eval_workers)
 
 
 def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
@@ -823,9 +825,11 @@ def train(run: Run, out: Path) -> dict:
         if not (0 < run.step < total and log.last_step < run.step and (due(cfg.log_every) or due(cfg.eval_every))):
             return
         evaluation = None
-        if due(cfg.eval_every) and run.task.has_env:  # custom data: no env, only the final offline estimate
+        if due(cfg.eval_every):
             evaluation = run.evaluate(seed=cfg.seed + run.step)
-            bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}", cost=f"{evaluation['norm_cost_mean']:.2f}")
+            if "safe" in evaluation:  # not on custom data, which has no env: only the cost critic's estimate
+                bar.set_postfix(reward=f"{evaluation['norm_reward_mean']:.2f}",
+                                cost=f"{evaluation['norm_cost_mean']:.2f}")
         with interrupts.deferred():  # the row written and the sums reset, or neither
             row = log.write(run.step, time.time() - start, evaluation)
         for warn in (warn_if_cost_critic_diverged, warn_if_hard_filter_stalled):
@@ -946,19 +950,33 @@ def load_checkpoint(path: Path) -> dict:
     return state
 
 
+def checkpoint_dims(state: dict) -> tuple[int, int]:
+    """The observation and action sizes the run's networks were built for."""
+    if "dims" in state:
+        return tuple(state["dims"])
+    task = get_task(state["config"]["task"])  # checkpoints from before 2026-12-20, all of DSRL tasks
+    return task.obs_dim, task.act_dim
+
+
 def policy_from_checkpoint(state: dict, device: str) -> EnvPolicy:
     cfg = Config(**state["config"])
-    if "dims" in state:
-        obs_dim, act_dim = state["dims"]
-    else:  # checkpoints from before 2026-12-20, all of DSRL tasks
-        obs_dim, act_dim = get_task(cfg.task).obs_dim, get_task(cfg.task).act_dim
-    actor = BACKBONES[cfg.backbone].actor_class(obs_dim, act_dim, cfg.hidden).to(device)
+    actor = BACKBONES[cfg.backbone].actor_class(*checkpoint_dims(state), cfg.hidden).to(device)
     try:
         actor.load_state_dict(state["actor"])
     except RuntimeError:  # osrl_baselines.py's runs keep OSRL's own networks, which need the run's data to rebuild
         raise ValueError(f"it holds a {cfg.learner} policy, not one of carl.py's or baselines.py's actors; an OSRL "
                          f"run's scores are in its eval.json and progress.csv") from None
     return make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(device))
+
+
+def cost_critic_from_checkpoint(state: dict, device: str) -> VectorizedCritic | None:
+    """The run's cost critic Q_c, rebuilt; None for a learner without one (BC-Safe, --no-cost, OSRL's)."""
+    cfg, saved = Config(**state["config"]), state["learner"].get("cost_critic")
+    if saved is None:
+        return None
+    net = VectorizedCritic(*checkpoint_dims(state), cfg.hidden, members=1, layer_norm=cfg.cost_layer_norm)
+    net.load_state_dict(saved)
+    return net.to(device)
 
 
 def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
@@ -989,7 +1007,15 @@ def eval_only(args: argparse.Namespace) -> None:
     except ValueError as err:
         fail(f"{args.checkpoint}: {err}")
     cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
-    result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, workers=cfg.eval_workers)
+    cost_net = cost_critic_from_checkpoint(state, args.device)  # for the Monte-Carlo check of FQE, as in training
+    cost_q = EnvCostQ(cost_net, policy.normalize) if cost_net is not None else None
+    result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, cost_q=cost_q,
+                      gamma=cfg.gamma, workers=cfg.eval_workers)
+    if cost_net is not None and cfg.dataset and Path(cfg.dataset).is_file():  # and the estimate from the data
+        data = load_dataset(cfg.dataset, task)
+        first_obs = policy.normalize(data["observations"][[start for start, _ in episode_bounds(data)]])
+        result = offline_cost_estimate(lambda obs, actions: cost_net(obs, actions)[0], policy.actor, first_obs,
+                                       relabel_budget(cfg, task.max_steps)) | result
     print(json.dumps(result))
     if args.video:
         try:

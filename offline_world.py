@@ -585,7 +585,7 @@ class MetricLog:
     FIELDS = ["step", "time_s", "critic_loss", "actor_loss", "q", "cost_loss", "cost_q", "cost_q_pi",
               "cost_q_above_bound", "relabeled", "norm_reward_mean", "norm_reward_std", "norm_cost_mean",
               "norm_cost_std", "return_mean", "cost_mean", "mc_cost_q", "mc_cost_return", "mc_start_cost_q",
-              "mc_start_cost_return"]
+              "mc_start_cost_return", "cost_q_start_mean"]
 
     def __init__(self, path: Path, resume_step: int, extra_fields: tuple[str, ...] = (),
                  unlogged: tuple[dict, dict] = ({}, {})):
@@ -652,8 +652,11 @@ def plot_progress(progress: Path, png: Path, title: str, cost_limit: float, budg
     if "critic" in ax_of:
         ax = ax_of["critic"]
         ax.plot(column(critic, "step"), column(critic, "cost_q"), label="batch mean Q_c(s, a)")
-        if not evals and all(r.get("cost_q_pi") for r in critic):
+        if not evals and all(r.get("cost_q_pi") for r in critic):  # no env: what the data says, on its own
             ax.plot(column(critic, "step"), column(critic, "cost_q_pi"), label="batch mean Q_c'(s', pi(s'))")
+            estimated = [r for r in rows if r.get("cost_q_start_mean")]
+            ax.plot(column(estimated, "step"), column(estimated, "cost_q_start_mean"), marker=".",
+                    label="the data's first states: mean Q_c(s_0, pi(s_0))")
         checked = [r for r in evals if r.get("mc_cost_q")]
         if checked:
             ax.plot(column(checked, "step"), column(checked, "mc_cost_q"), marker=".",

@@ -421,6 +421,7 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
     assert final["norm_cost_mean"] == pytest.approx(final["cost_mean"] / 5.0)
     assert 0 <= final["mc_start_cost_return"] <= final["cost_mean"]  # discounted from s_0: at most an episode's mean
     assert final["mc_start_cost_q"] != final["mc_cost_q"]  # at the first states only, not at all visited ones
+    assert final["first_states"] == 3 and final["predicted_safe"] == (final["cost_q_start_mean"] <= 5.0)
     rows = read_progress(out)
     assert [int(r["step"]) for r in rows] == [50, 100, 150, 200, 250, 300]
     assert rows[2]["norm_reward_mean"] != "" and rows[-1]["norm_reward_mean"] != ""
@@ -433,7 +434,11 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
     assert evaluated.returncode == 0, evaluated.stderr
     assert "normalized cost" in evaluated.stdout.strip().splitlines()[-1]
     # the first worker's block is the final evaluation's first episode, played the same way
-    assert json.loads(evaluated.stdout.splitlines()[0])["episode_returns"][0] == final["episode_returns"][0]
+    reevaluated = json.loads(evaluated.stdout.splitlines()[0])
+    assert reevaluated["episode_returns"][0] == final["episode_returns"][0]
+    for key in ("cost_q_start_mean", "predicted_safe"):  # the checkpoint's cost critic, rebuilt, on the same data
+        assert reevaluated[key] == pytest.approx(final[key]), key
+    assert {"mc_cost_q", "mc_start_cost_q", "mc_start_cost_return"} <= set(reevaluated)  # and its episodes' check
     # the same policy in a user's hands: carl.load_policy, played in this process
     policy = carl.load_policy(out / "checkpoint.pt")
     assert policy(np.zeros(CAR_RUN.obs_dim)).shape == (CAR_RUN.act_dim,)
@@ -585,11 +590,14 @@ def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estima
     carl.main(["--task", "custom", "--dataset", str(path), "--cost-limit", "3", *SMALL, "--steps", "40",
                "--eval-every", "20", "--out", str(out)])
     result = json.loads((out / "eval.json").read_text())
-    assert result["offline"] and result["episodes"] == 4 and result["budget"] == 3.0 and result["task"] == "custom"
+    assert result["first_states"] == 4 and result["budget"] == 3.0 and result["task"] == "custom"
+    assert "safe" not in result and "norm_cost_mean" not in result  # nothing measured
     assert result["predicted_safe"] == (result["cost_q_start_mean"] <= 3.0) and result["cost_q_start_std"] > 0
     assert ("predicted safe" if result["predicted_safe"] else "predicted UNSAFE") in capsys.readouterr().out
     rows = list(csv.DictReader((out / "progress.csv").open()))
     assert [int(r["step"]) for r in rows] == [20, 40] and all(r["norm_reward_mean"] == "" for r in rows)
+    assert rows[0]["cost_q_start_mean"] != ""  # the estimate at each evaluation step, the last one eval.json's
+    assert float(rows[-1]["cost_q_start_mean"]) == pytest.approx(result["cost_q_start_mean"])
     assert png_size(out / "training.png") == (600, 400)  # one panel: the cost critic (no evaluations)
     assert carl.load_policy(out / "checkpoint.pt")(np.zeros(5)).shape == (3,)
     carl.main(["--resume", str(out), "--steps", "60"])
@@ -604,10 +612,10 @@ def test_the_offline_estimate_is_the_cost_critics_mean_at_the_first_states_again
     cost_critic = lambda obs, actions: obs[:, 0] + actions[:, 0]  # noqa: E731
     actor = lambda obs: torch.zeros_like(obs)  # noqa: E731
     estimate = carl.offline_cost_estimate(cost_critic, actor, first_obs, budget=2.0)
-    assert estimate == {"offline": True, "episodes": 2, "cost_q_start_mean": 2.0, "cost_q_start_std": 1.0,
-                        "budget": 2.0, "predicted_safe": True}
+    assert estimate == {"cost_q_start_mean": 2.0, "cost_q_start_std": 1.0, "first_states": 2, "budget": 2.0,
+                        "predicted_safe": True}
     assert not carl.offline_cost_estimate(cost_critic, actor, first_obs, budget=1.9)["predicted_safe"]
-    assert carl.offline_cost_estimate(None, actor, first_obs, budget=2.0) == {"offline": True, "episodes": 2}
+    assert carl.offline_cost_estimate(None, actor, first_obs, budget=2.0) == {}
 
 
 def test_custom_data_of_the_wrong_rank_exits_2_with_one_line(tmp_path):
