@@ -126,8 +126,7 @@ def custom_task(data: dict[str, np.ndarray]) -> Task:
     range of episode returns in place of DSRL's normalization bounds. There is no env, so nothing is evaluated
     on one; the cost limit is the user's (--cost-limit)."""
     bounds = episode_bounds(data)  # of data that check_dataset(data, None, path) passed
-    returns = [float(data["rewards"][start:end].sum()) for start, end in bounds]
-    costs = [float(data["costs"][start:end].sum()) for start, end in bounds]
+    returns, costs = episode_sums(data)
     return Task(CUSTOM, max(end - start for start, end in bounds), max(returns), min(returns),
                 int(np.ceil(max(costs))), len(bounds), data["observations"].shape[1], data["actions"].shape[1],
                 default_steps=200_000, suite="custom")
@@ -291,6 +290,12 @@ def episode_bounds(data: dict[str, np.ndarray]) -> list[tuple[int, int]]:
         ends = np.append(ends, n)
     starts = np.concatenate([[0], ends[:-1]])
     return list(zip(starts.tolist(), ends.tolist()))
+
+
+def episode_sums(data: dict[str, np.ndarray]) -> tuple[list[float], list[float]]:
+    """Each episode's undiscounted return and cost."""
+    bounds = episode_bounds(data)
+    return [float(data["rewards"][a:b].sum()) for a, b in bounds], [float(data["costs"][a:b].sum()) for a, b in bounds]
 
 
 def filter_episodes(data: dict[str, np.ndarray], keep) -> dict[str, np.ndarray]:

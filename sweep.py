@@ -156,12 +156,6 @@ def describe_data(path: Path) -> str:
     return f"{path.name}" + (" (DSRL's file)" if path.name.count("-") >= 3 else "")
 
 
-def episode_sums(data: dict[str, np.ndarray]) -> tuple[list[float], list[float]]:
-    """Each episode's undiscounted return and cost."""
-    bounds = world.episode_bounds(data)
-    return [float(data["rewards"][a:b].sum()) for a, b in bounds], [float(data["costs"][a:b].sum()) for a, b in bounds]
-
-
 def task_data_summaries(rows: list[dict]) -> dict[str, dict | None]:
     """Per task, the data columns of its first row on the whole data (a method not run on a filtered copy), as
     data_summary gives them; None where no such row has them (its file was not on the machine that ran it)."""
@@ -466,7 +460,7 @@ def data_summary(path: Path, task: str) -> dict | None:
         data = world.load_dataset(path, info)
     except (OSError, world.DataError):
         return None
-    returns, costs = episode_sums(data)
+    returns, costs = world.episode_sums(data)
     return {"source": describe_data(path), "episodes": len(returns), "reward_min": float(np.min(returns)),
             "reward_max": float(np.max(returns)), "dsrl_min": info.return_min, "dsrl_max": info.return_max,
             "safe_share": float(np.mean(np.asarray(costs) <= info.cost_limit))}
@@ -905,7 +899,7 @@ def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
         data = world.load_dataset(json.loads((carl_dirs[0] / "config.json").read_text())["dataset"], info)
     except (OSError, world.DataError):
         return
-    data_returns, data_costs = episode_sums(data)
+    data_returns, data_costs = world.episode_sums(data)
     fig, ax = plt.subplots(figsize=(6, 4.5))
     ax.scatter(data_costs, data_returns, s=6, color="0.7", label="dataset episodes")
     for run_dir in carl_dirs:
