@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from collect import find_dataset  # DSRL's file, the project's built one, or a new build
 from offline_world import (CUSTOM, TASKS, CostQ, DataError, DefaultsFormatter, Interrupts, MetricLog,
                            OneLineErrorParser, Policy, Task, Terminated, __version__, add_dataclass_options,
-                           env_missing, episode_bounds, fail, file_sha256, get_task, load_dataset, play_episodes,
+                           env_missing, episode_starts, fail, file_sha256, get_task, load_dataset, play_episodes,
                            play_in_parallel, plot_progress, record_episode, resolve_task, save_atomic, score,
                            write_json)
 
@@ -683,7 +683,7 @@ class ReplayBuffer:
         self.rewards = tensor(data["rewards"])
         self.costs = tensor(data["costs"])
         self.dones = tensor(data["terminals"])  # timeouts are not terminal: the target still bootstraps
-        self.first_obs = self.obs[[start for start, _ in episode_bounds(data)]]  # s_0 of each episode
+        self.first_obs = self.obs[episode_starts(data)]  # s_0 of each episode
         self.generator = generator
         self.size = len(self.rewards)
 
@@ -762,9 +762,9 @@ class Run:
 
 def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
     task = get_task(cfg.task, data)
-    if cfg.cost_limit is None and not task.has_env:
-        raise ValueError(f"the {CUSTOM} task has no default cost limit: give one (--cost-limit)")
     if cfg.cost_limit is None:
+        if not task.has_env:
+            raise ValueError(f"the {CUSTOM} task has no default cost limit: give one (--cost-limit)")
         cfg.cost_limit = task.cost_limit
     if cfg.steps is None:  # resolved here, so that a schedule over the run (IQL's actor) and the record know it
         cfg.steps = task.default_steps
@@ -969,14 +969,15 @@ def policy_from_checkpoint(state: dict, device: str) -> EnvPolicy:
     return make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(device))
 
 
-def cost_critic_from_checkpoint(state: dict, device: str) -> VectorizedCritic | None:
-    """The run's cost critic Q_c, rebuilt; None for a learner without one (BC-Safe, --no-cost, OSRL's)."""
+def cost_critic_from_checkpoint(state: dict, device: str) -> CostCritic | None:
+    """The run's cost critic Q_c, rebuilt to be evaluated; None for a learner without one (BC-Safe, --no-cost,
+    OSRL's)."""
     cfg, saved = Config(**state["config"]), state["learner"].get("cost_critic")
     if saved is None:
         return None
-    net = VectorizedCritic(*checkpoint_dims(state), cfg.hidden, members=1, layer_norm=cfg.cost_layer_norm)
-    net.load_state_dict(saved)
-    return net.to(device)
+    cost_critic = CostCritic(*checkpoint_dims(state), cfg, torch.device(device), q_max=math.inf)  # no FQE step here
+    cost_critic.net.load_state_dict(saved)
+    return cost_critic
 
 
 def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
@@ -1007,15 +1008,15 @@ def eval_only(args: argparse.Namespace) -> None:
     except ValueError as err:
         fail(f"{args.checkpoint}: {err}")
     cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
-    cost_net = cost_critic_from_checkpoint(state, args.device)  # for the Monte-Carlo check of FQE, as in training
-    cost_q = EnvCostQ(cost_net, policy.normalize) if cost_net is not None else None
+    cost_critic = cost_critic_from_checkpoint(state, args.device)  # for the Monte-Carlo check of FQE, as in training
+    cost_q = EnvCostQ(cost_critic.net, policy.normalize) if cost_critic is not None else None
     result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, cost_q=cost_q,
                       gamma=cfg.gamma, workers=cfg.eval_workers)
-    if cost_net is not None and cfg.dataset and Path(cfg.dataset).is_file():  # and the estimate from the data
+    if cost_critic is not None and cfg.dataset and Path(cfg.dataset).is_file():  # and the estimate from the data
         data = load_dataset(cfg.dataset, task)
-        first_obs = policy.normalize(data["observations"][[start for start, _ in episode_bounds(data)]])
-        result = offline_cost_estimate(lambda obs, actions: cost_net(obs, actions)[0], policy.actor, first_obs,
-                                       relabel_budget(cfg, task.max_steps)) | result
+        first_obs = policy.normalize(data["observations"][episode_starts(data)])
+        budget = relabel_budget(cfg, task.max_steps)
+        result = offline_cost_estimate(cost_critic, policy.actor, first_obs, budget) | result
     print(json.dumps(result))
     if args.video:
         try:

@@ -292,6 +292,11 @@ def episode_bounds(data: dict[str, np.ndarray]) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist()))
 
 
+def episode_starts(data: dict[str, np.ndarray]) -> list[int]:
+    """The index of each episode's first transition."""
+    return [start for start, _ in episode_bounds(data)]
+
+
 def episode_sums(data: dict[str, np.ndarray]) -> tuple[list[float], list[float]]:
     """Each episode's undiscounted return and cost."""
     bounds = episode_bounds(data)
