@@ -37,7 +37,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from collect import find_dataset  # DSRL's file, the project's built one, or a new build
-from offline_world import (CUSTOM, TASKS, CostQ, DataError, DefaultsFormatter, Interrupts, MetricLog,
+from offline_world import (CUSTOM, TASKS, ActionRange, CostQ, DataError, DefaultsFormatter, Interrupts, MetricLog,
                            OneLineErrorParser, Policy, Task, Terminated, __version__, add_dataclass_options,
                            env_missing, episode_starts, fail, file_sha256, get_task, load_dataset, play_episodes,
                            play_in_parallel, plot_progress, record_episode, resolve_task, save_atomic, score,
@@ -601,12 +601,13 @@ class EnvPolicy:
     """The env-facing policy: the same observation normalization as in training, deterministic actions.
     A class, not a closure, so that evaluation workers can be sent a copy."""
 
-    def __init__(self, actor: nn.Module, normalize: ObservationNormalizer):
-        self.actor, self.normalize = actor, normalize
+    def __init__(self, actor: nn.Module, normalize: ObservationNormalizer, action_range: ActionRange | None = None):
+        self.actor, self.normalize, self.action_range = actor, normalize, action_range
 
     @torch.no_grad()
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        return self.actor(self.normalize(obs)[None])[0].cpu().numpy()
+        action = self.actor(self.normalize(obs)[None])[0].cpu().numpy()
+        return action if self.action_range is None else self.action_range.from_unit(action)  # custom data's units
 
     def reset(self) -> None:
         """An episode starts; passed on to an actor that keeps a history (OSRL's CDT, osrl_baselines.py)."""
@@ -619,7 +620,7 @@ class EnvPolicy:
             self.actor.observe(reward, cost)
 
     def to(self, device: torch.device | str) -> "EnvPolicy":
-        return EnvPolicy(copy.deepcopy(self.actor).to(device), self.normalize.to(device))
+        return EnvPolicy(copy.deepcopy(self.actor).to(device), self.normalize.to(device), self.action_range)
 
 
 class EnvCostQ:
@@ -637,8 +638,9 @@ class EnvCostQ:
         return EnvCostQ(copy.deepcopy(self.cost_q_net).to(device), self.normalize.to(device))
 
 
-def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device) -> EnvPolicy:
-    return EnvPolicy(actor, ObservationNormalizer(obs_mean, obs_std, device))
+def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device,
+                action_range: ActionRange | None = None) -> EnvPolicy:
+    return EnvPolicy(actor, ObservationNormalizer(obs_mean, obs_std, device), action_range)
 
 
 def make_env_cost_q(cost_critic: CostCritic, obs_mean: np.ndarray, obs_std: np.ndarray,
@@ -727,6 +729,7 @@ class Run:
     # MetricLog's sums and counts since its last row, as they were at the last save (a resumed row needs them)
     unlogged: tuple[dict, dict] = field(default_factory=lambda: ({}, {}))
     warnings_shown: set[str] = field(default_factory=set)  # each training warning is shown once
+    action_range: ActionRange | None = None  # custom data's actions, trained on as mapped onto [-1, 1]
 
     def checkpoint(self) -> dict:
         return {"config": dataclasses.asdict(self.cfg), "step": self.step, "train_time": self.train_time,
@@ -734,6 +737,7 @@ class Run:
                 "learner": self.learner.state_dict(), "actor": self.learner.actor.state_dict(),
                 "obs_mean": self.buffer.obs_mean, "obs_std": self.buffer.obs_std,
                 "dims": (self.task.obs_dim, self.task.act_dim),  # what --task custom's policy is rebuilt with
+                "action_range": None if self.action_range is None else dataclasses.astuple(self.action_range),
                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "version": __version__}
 
@@ -773,8 +777,12 @@ def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, Lear
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
     if cfg.learner not in learners:
         raise ValueError(f"unknown learner {cfg.learner!r} (baselines are run and resumed with baselines.py)")
+    action_range = None if task.has_env else ActionRange.of(data["actions"])
+    if action_range is not None:
+        data = data | {"actions": action_range.to_unit(data["actions"])}
     learner, data = learners[cfg.learner](cfg, task, data, device, generator)
-    return Run(cfg, task, device, ReplayBuffer(data, device, generator), learner, generator)
+    return Run(cfg, task, device, ReplayBuffer(data, device, generator), learner, generator,
+               action_range=action_range)
 
 
 def warn_if_cost_critic_diverged(run: Run, row: dict, write: Callable[[str], None]) -> None:
@@ -966,7 +974,9 @@ def policy_from_checkpoint(state: dict, device: str) -> EnvPolicy:
     except RuntimeError:  # osrl_baselines.py's runs keep OSRL's own networks, which need the run's data to rebuild
         raise ValueError(f"it holds a {cfg.learner} policy, not one of carl.py's or baselines.py's actors; an OSRL "
                          f"run's scores are in its eval.json and progress.csv") from None
-    return make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(device))
+    action_range = state.get("action_range")  # (low, high) of custom data's actions, else None
+    return make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(device),
+                       None if action_range is None else ActionRange(*action_range))
 
 
 def cost_critic_from_checkpoint(state: dict, device: str) -> CostCritic | None:
@@ -1087,6 +1097,10 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         run.restore(state)
     print(f"{cfg.task}: {run.buffer.size} transitions from {path}; kappa {cfg.cost_limit}, {cfg.learner}: "
           f"{run.learner.description}; writing to {out}", file=sys.stderr)
+    if run.action_range is not None:
+        print(f"actions outside [-1, 1]: each dimension's range in the data, from {run.action_range.low} to "
+              f"{run.action_range.high}, is mapped onto [-1, 1] to train, and the policy's actions back "
+              f"(carl.load_policy acts in the data's units)", file=sys.stderr)
     result = train(run, out)
     write_json(result | {"task": cfg.task, "seed": cfg.seed, "steps": run.step, "cost_limit": cfg.cost_limit},
                out / "eval.json")

@@ -262,9 +262,32 @@ def check_dataset(data: dict[str, np.ndarray], task: Task | None, path: Path) ->
         if not np.isin(data[key], (0.0, 1.0)).all():
             raise DataError(f"{path}: {key} must be 0 or 1, found {np.setdiff1d(data[key], (0.0, 1.0))[:3]}")
     largest = float(np.abs(data["actions"]).max())
-    if largest > ACTION_BOUND + 1e-6:
+    if task is not None and largest > ACTION_BOUND + 1e-6:  # custom data's actions are rescaled (ActionRange)
         print(f"warning: {path}: actions reach {largest:.3g}, outside the env's [-1, 1]; the env clips them and a "
               f"tanh policy cannot reproduce them", file=sys.stderr)
+
+
+@dataclass(frozen=True)
+class ActionRange:
+    """Per-dimension [low, high] of a user's own actions (--task custom) that leave [-1, 1], the range of the
+    actors' tanh: training sees them mapped affinely onto [-1, 1], and the policy's actions are mapped back."""
+    low: np.ndarray
+    high: np.ndarray
+
+    @classmethod
+    def of(cls, actions: np.ndarray) -> "ActionRange | None":
+        """The data's range if its actions leave [-1, 1], else None (they are used as they are)."""
+        if np.abs(actions).max() <= ACTION_BOUND + 1e-6:
+            return None
+        return cls(actions.min(axis=0).astype(np.float32), actions.max(axis=0).astype(np.float32))
+
+    def to_unit(self, actions: np.ndarray) -> np.ndarray:
+        half_width = (self.high - self.low) / 2
+        half_width = np.where(half_width > 0, half_width, 1.0)  # a constant dimension maps to 0
+        return ((actions - (self.high + self.low) / 2) / half_width).astype(np.float32)
+
+    def from_unit(self, actions: np.ndarray) -> np.ndarray:
+        return ((self.high + self.low) / 2 + actions * (self.high - self.low) / 2).astype(np.float32)
 
 
 def save_dataset(path: str | Path, data: dict[str, np.ndarray], attrs: dict | None = None) -> Path:

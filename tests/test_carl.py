@@ -607,6 +607,38 @@ def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estima
     assert stop.value.code == 2 and "no env to be evaluated on" in capsys.readouterr().err
 
 
+def test_custom_actions_outside_the_tanh_range_are_trained_on_rescaled_and_acted_in_the_datas_units(tmp_path,
+                                                                                                    capsys):
+    """A user's actions in [0, 10], [-5, 5] and a constant 3: the run trains on them mapped onto [-1, 1], and
+    load_policy's actions are back in the data's ranges (a tanh actor alone could only give [-1, 1])."""
+    rng = np.random.default_rng(1)
+    n = 300
+    actions = np.stack([rng.uniform(0, 10, n), rng.uniform(-5, 5, n), np.full(n, 3.0)], axis=1)
+    data = {"observations": rng.normal(size=(n, 4)), "next_observations": rng.normal(size=(n, 4)),
+            "actions": actions, "rewards": rng.uniform(0, 1, n), "costs": np.zeros(n), "terminals": np.zeros(n),
+            "timeouts": (np.arange(n) % 100 == 99).astype(float)}
+    path, out = world.save_dataset(tmp_path / "mine.hdf5", data), tmp_path / "run"
+    carl.main(["--task", "custom", "--dataset", str(path), "--cost-limit", "3", *SMALL, "--steps", "20",
+               "--eval-every", "20", "--out", str(out)])
+    assert "is mapped onto [-1, 1] to train" in capsys.readouterr().err
+    low, high = torch.load(out / "checkpoint.pt", weights_only=False)["action_range"]
+    np.testing.assert_allclose(low, actions.min(axis=0), rtol=1e-6)
+    np.testing.assert_allclose(high, actions.max(axis=0), rtol=1e-6)
+    policy = carl.load_policy(out / "checkpoint.pt")
+    acted = np.array([policy(obs) for obs in rng.normal(size=(50, 4)) * 3])
+    assert ((acted >= low - 1e-5) & (acted <= high + 1e-5)).all() and (acted[:, 2] == 3.0).all()
+    assert acted[:, 0].max() > 1.0  # the first dimension in [0, 10]'s units, not the actor's [-1, 1]
+
+
+def test_an_action_range_maps_onto_the_unit_box_and_back_and_leaves_unit_actions_alone():
+    actions = np.array([[0.0, -4.0, 2.0], [10.0, 4.0, 2.0], [2.5, 0.0, 2.0]], dtype=np.float32)
+    action_range = world.ActionRange.of(actions)
+    unit = action_range.to_unit(actions)
+    np.testing.assert_allclose(unit, [[-1, -1, 0], [1, 1, 0], [-0.5, 0, 0]])
+    np.testing.assert_allclose(action_range.from_unit(unit), actions)
+    assert world.ActionRange.of(np.clip(actions, -1, 1)) is None  # already in the actors' range: used as is
+
+
 def test_the_offline_estimate_is_the_cost_critics_mean_at_the_first_states_against_the_budget():
     first_obs = torch.tensor([[1.0], [3.0]])
     cost_critic = lambda obs, actions: obs[:, 0] + actions[:, 0]  # noqa: E731
