@@ -12,7 +12,8 @@
 Every run is one job of sweep.py's Ray pool, taken in this order whenever one of the two workers is free, so no
 core waits for the other's stage to end. A run whose task has no dataset yet builds it first (collect.py, its 2
 learners one after the other on the job's one core: the same file as side by side), under a lock, so that the
-task's other runs wait for that one build. Close verdicts are looked up again once a round of jobs is done: a close
+task's other runs wait for that one build; where a round's first two runs need the same missing dataset, the queue
+builds it first, one learner per core. Close verdicts are looked up again once a round of jobs is done: a close
 seed 10 that lands in one round gets its seeds 20 and 30 in the next.
 Shorter runs go before longer ones where the order is free: a machine here may not outlive a session (about 3 h),
 and a run's checkpoint does not outlive its machine, so a 200k run (about 1.5 h) can land where a 400k one cannot.
@@ -142,9 +143,9 @@ def time_left(planned: list[tuple[tuple, int]], workers: int) -> str:
             f"method's seconds per update so far, from progress.csv; builds not counted{unrated})")
 
 
-def build_then_run(task: str, command: list[str]) -> None:
-    """A job's body: the task's dataset built if it is missing, then the run in this process's place. One build per
-    task: its other runs wait on the lock until the file is there."""
+def build_once(task: str, learners_at_a_time: int) -> None:
+    """The task's dataset built if it is missing, under its lock: one build per task, whose other runs wait on the
+    lock until the file is there. SIGTERM stops the build (it saves first) or the wait: SystemExit(143)."""
     signal.signal(signal.SIGTERM, world.raise_terminated)
     path = collect.find_dataset(task, build=False)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -152,11 +153,31 @@ def build_then_run(task: str, command: list[str]) -> None:
         with path.with_name(path.name + ".lock").open("w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             if not path.exists():
-                # one learner at a time: the other core is the other job's; SystemExit(143) where stopped
-                collect.main(["--task", task, "--no-progress", "--parallel", "1"])
+                collect.main(["--task", task, "--no-progress", "--parallel", str(learners_at_a_time)])
     except world.Terminated:  # while it waited for the lock
         raise SystemExit(143)
+
+
+def build_then_run(task: str, command: list[str]) -> None:
+    """A job's body: the task's dataset built if it is missing (one learner at a time: the other core is the other
+    job's), then the run in this process's place."""
+    build_once(task, 1)
     os.execv(command[0], command)
+
+
+def build_shared_dataset_first(jobs: list[tuple], workers: int) -> None:
+    """Where the round's first `workers` jobs all need one missing dataset, build it first with a learner per core
+    (the same file as one at a time): inside the jobs, one would build it on one core and the others would wait."""
+    tasks = {spec.task for spec, _, _ in jobs[:workers]}
+    if workers > 1 and len(jobs) >= workers and len(tasks) == 1:
+        task = tasks.pop()
+        if not collect.find_dataset(task, build=False).exists():
+            print(f"building {task}'s dataset, {workers} learners at a time, before its runs", file=sys.stderr)
+            previous = signal.getsignal(signal.SIGTERM)
+            try:
+                build_once(task, workers)
+            finally:
+                signal.signal(signal.SIGTERM, previous)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -200,6 +221,7 @@ def main(argv=None) -> None:
             break
         attempted |= {run_dir for _, _, run_dir in jobs}
         print(f"{len(jobs)} runs to run, {args.workers} at a time", file=sys.stderr)
+        build_shared_dataset_first(jobs, args.workers)
         failed += sweep.run_sweep(jobs, None, args.workers, 0.0)
     if failed:
         print(f"the queue is done; {len(failed)} runs failed (rerun to retry them)", file=sys.stderr)

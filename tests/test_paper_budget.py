@@ -79,6 +79,18 @@ def test_a_missing_dataset_is_built_once_one_learner_at_a_time_then_the_run_take
     assert built == [["--task", "CarRun", "--no-progress", "--parallel", "1"]] and ran == [["/bin/echo", "run"]] * 2
 
 
+def test_a_dataset_the_first_two_runs_share_is_built_first_with_a_learner_per_core(tmp_path, monkeypatch):
+    built = []
+    monkeypatch.setattr(collect, "main", lambda argv: (built.append(argv), carrun_dataset()))
+    job = lambda task, seed: (sweep.RunSpec(task, "CARL", seed, 5.0), [], tmp_path / task / str(seed))  # noqa: E731
+    queue.build_shared_dataset_first([job("CarRun", 10), job("DroneRun", 10)], 2)  # two builds side by side
+    queue.build_shared_dataset_first([job("CarRun", 10), job("CarRun", 20)], 1)  # one worker: the job builds it
+    assert built == []
+    queue.build_shared_dataset_first([job("CarRun", 10), job("CarRun", 20), job("DroneRun", 10)], 2)
+    queue.build_shared_dataset_first([job("CarRun", 10), job("CarRun", 20)], 2)  # there now
+    assert built == [["--task", "CarRun", "--no-progress", "--parallel", "2"]]
+
+
 def test_a_run_waits_for_its_tasks_build_and_stops_on_sigterm_while_it_waits():
     import fcntl
 
