@@ -328,13 +328,10 @@ def episode_sums(data: dict[str, np.ndarray]) -> tuple[list[float], list[float]]
 
 def filter_episodes(data: dict[str, np.ndarray], keep) -> dict[str, np.ndarray]:
     """The transitions of the episodes whose (episode return, episode cost) satisfy keep(return, cost)."""
-    rows = [np.arange(start, end) for start, end in episode_bounds(data)
-            if keep(float(data["rewards"][start:end].sum()), float(data["costs"][start:end].sum()))]
+    rows = [np.arange(start, end) for (start, end), episode_return, episode_cost
+            in zip(episode_bounds(data), *episode_sums(data)) if keep(episode_return, episode_cost)]
     index = np.concatenate(rows) if rows else np.zeros(0, dtype=int)
     return {key: value[index] for key, value in data.items()}
-
-
-# ---------------------------------------------------------------------------------------------- BC-Safe
 
 
 # ----------------------------------------------------------------------------------------------
