@@ -513,8 +513,9 @@ def safe_on_line(safe_on: dict[str, list[bool]]) -> str:
 
 def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: Path | None = None,
                   paper: Path | None = PAPER_TABLE) -> list[dict]:
-    """results.csv, table.md, safety.md and the plots of the runs under `root`; the tables and results.csv also
-    hold the rows of the `merge` files that merge_results keeps (plots only the runs here). With `short`, a
+    """results.csv, table.md, safety.md and the plots of the runs under `root`; the tables, results.csv and
+    scores.png also hold the rows of the `merge` files that merge_results keeps (the other plots only the runs
+    here). With `short`, a
     results.csv of a shorter budget, also budget.md: each task's CARL verdict here beside the one there. With
     `paper`, the paper's Table 1 values (read_paper_table), also paper.md: this project's verdicts beside them."""
     local = collect_results(root)
@@ -534,6 +535,7 @@ def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: P
         (root / "paper.md").write_text(paper_table(rows, paper_values))
         plot_paper_costs(root, rows, paper_values)
     plot_all(root, local)
+    plot_scores(root, rows)
     for method in ("CARL", *BUDGET_METHODS):
         plot_cost_over_training(root, method)
     return rows
@@ -742,6 +744,54 @@ def plot_cost_over_training(root: Path, method: str = "CARL", short_budget: int 
                  f"updates, the cpu preset)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_scores(root: Path, rows: list[dict]) -> Path | None:
+    """scores.png: one panel per task, each method's final normalized cost (x, symlog) and reward (y) at the task's
+    kappa, a small dot per seed and a large one for the mean over seeds, the budget (1) drawn and the unsafe side
+    shaded: the tables' verdicts in one picture. From the rows of results.csv (merged ones too)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows, path = at_default_kappa(rows), root / "scores.png"
+    tasks = [task for task in world.TASKS if any(r["task"] == task for r in rows)]
+    if not tasks:
+        path.unlink(missing_ok=True)
+        return None
+    methods = [method for method in METHODS if any(r["method"] == method for r in rows)]
+    colors = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
+    columns = min(3, len(tasks))
+    panel_rows = (len(tasks) + columns - 1) // columns
+    fig, axes = plt.subplots(panel_rows, columns, figsize=(4.2 * columns, 3.5 * panel_rows + 1.0), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        right = max(2.0, 1.5 * max(r["norm_cost"] for r in rows if r["task"] == task))
+        for method in methods:
+            runs = [r for r in rows if r["task"] == task and r["method"] == method]
+            if not runs:
+                continue
+            costs, rewards = [r["norm_cost"] for r in runs], [r["norm_reward"] for r in runs]
+            ax.scatter(costs, rewards, s=10, color=colors[method], alpha=0.5)
+            ax.scatter([np.mean(costs)], [np.mean(rewards)], s=60, color=colors[method], edgecolor="k",
+                       label=f"{method} ({len(runs)}, {budget_of(runs)})")
+        ax.axvline(1.0, color="k", linestyle="--", linewidth=1)
+        ax.axvspan(1.0, right, color="tab:red", alpha=0.07)
+        ax.set_xscale("symlog", linthresh=1.0)
+        ax.set_xlim(-0.05, right)
+        ax.set_title(f"{task} (kappa {world.TASKS[task].cost_limit:g})", fontsize=9)
+        ax.set_xlabel("normalized cost (symlog past 1)", fontsize=8)
+        ax.set_ylabel("normalized reward", fontsize=8)
+        ax.legend(fontsize=6)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    fig.suptitle("Final evaluation per task: normalized reward against normalized cost (small: a seed; large: "
+                 "the mean over the seeds,\ntheir number and updates x batch in brackets; dashed: the budget, safe "
+                 "to its left)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
 

@@ -44,6 +44,13 @@ def write_dataset(path: Path, n: int = 600, seed: int = 0, task: world.Task = wo
     return path
 
 
+def png_size(path: Path) -> tuple[int, int]:
+    """A PNG's width and height, from its IHDR chunk."""
+    header = path.read_bytes()[:24]
+    assert header[:8] == b"\x89PNG\r\n\x1a\n"
+    return int.from_bytes(header[16:20], "big"), int.from_bytes(header[20:24], "big")
+
+
 def sigint_as_in(shell: str):
     """A Popen preexec_fn giving the child SIGINT's disposition in an interactive shell (Ctrl-C reaches it) or as
     a background job (`cmd &` starts it with SIGINT ignored), whatever the test runner itself inherited."""

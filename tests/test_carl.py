@@ -17,7 +17,7 @@ from hypothesis.extra.numpy import arrays
 
 import carl
 import offline_world as world
-from conftest import sigint_as_in, write_dataset
+from conftest import png_size, sigint_as_in, write_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 CAR_RUN = world.TASKS["CarRun"]
@@ -353,13 +353,6 @@ def test_hard_filter_stall_warning_is_shown_once_and_only_for_the_hard_filter():
 
 
 # ---------------------------------------------------------------------------------------------- end to end
-def png_size(path: Path) -> tuple[int, int]:
-    """A PNG's width and height, from its IHDR chunk."""
-    header = path.read_bytes()[:24]
-    assert header[:8] == b"\x89PNG\r\n\x1a\n"
-    return int.from_bytes(header[16:20], "big"), int.from_bytes(header[20:24], "big")
-
-
 def test_a_run_without_a_cost_critic_is_pictured_without_its_panel(tmp_path):
     progress = tmp_path / "progress.csv"
     progress.write_text("step,time_s,actor_loss,norm_reward_mean,norm_reward_std,norm_cost_mean,norm_cost_std\n"

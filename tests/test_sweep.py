@@ -10,7 +10,7 @@ import pytest
 import baselines
 import offline_world as world
 import sweep
-from conftest import sigint_as_in, write_dataset
+from conftest import png_size, sigint_as_in, write_dataset
 
 EXPORTED_RUN = sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10"  # a finished run
 
@@ -43,7 +43,7 @@ def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
     for method in ("CARL", "TD3-BC-Lag"):  # a figure for each method of the budget table that ran
         assert (out / f"cost_over_training_{method}.png").stat().st_size > 1000
     assert "| CarRun | ✓ 0.97 / 0.02 |" in (out / "paper.md").read_text()  # the paper's CARL beside this run
-    assert (out / "paper.png").stat().st_size > 1000
+    assert (out / "paper.png").stat().st_size > 1000 and (out / "scores.png").stat().st_size > 1000
     assert not (out / "cost_over_training_CARL-discounted.png").exists()  # no CARL-discounted run, no figure
     exported = tmp_path / "exported"
     sweep.main([*argv, "--report", "--short", str(out / "results.csv"), "--export", str(exported)])
@@ -150,6 +150,16 @@ def test_fqe_check_table_leaves_a_window_without_backbone_steps_blank(tmp_path):
 def row(method, reward, cost, seed=10):
     return {"task": "CarRun", "method": method, "cost_limit": 5.0, "seed": seed, "norm_reward": reward,
             "norm_cost": cost, "data_source": "test"}
+
+
+def test_scores_figure_has_a_panel_per_task_and_goes_with_its_rows(tmp_path):
+    rows = [row("CARL", 0.6, 0.5), row("CARL", 0.8, 0.9, seed=20), row("BC-Safe", 0.5, 3.0),
+            row("CARL", 0.2, 12.0) | {"task": "BallRun"}, row("CARL", 0.2, 0.1) | {"cost_limit": 10.0}]
+    rows = [r | {"steps": 200_000, "batch_size": 512} for r in rows]
+    path = sweep.plot_scores(tmp_path, rows)
+    assert path == tmp_path / "scores.png" and png_size(path) == (840, 450)  # two panels side by side
+    assert sweep.plot_scores(tmp_path, [r for r in rows if r["cost_limit"] == 10.0]) is None  # no run at kappa 5
+    assert not path.exists()  # an earlier figure does not outlive its rows
 
 
 def test_table_marks_best_safe_and_unsafe():
