@@ -1045,6 +1045,16 @@ def default_out(cfg: Config) -> Path:
     return Path("runs") / cfg.task / f"{learner}_seed{cfg.seed}"
 
 
+def refuse_resume_on_other_data(out: Path, path: Path, sha256: str) -> None:
+    """A resumed run must go on with the file it started on: the same path can hold another build (a new machine
+    rebuilds the dataset, and builds differ between CPUs)."""
+    config = out / "config.json"
+    started_on = json.loads(config.read_text()).get("dataset_sha256") if config.is_file() else None
+    if started_on and started_on != sha256:
+        fail(f"{out} started on a file of sha256 {started_on}..., and {path} is {sha256}...: resuming would train "
+             f"on two datasets; put the run's own file there or start a new run")
+
+
 def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
          description: str | None = None, unused: tuple[str, ...] = ()) -> None:
     """The command line. baselines.py calls it with its own learners (then --method picks one)."""
@@ -1086,13 +1096,16 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         data = load_dataset(path, task)
     except DataError as err:
         fail(str(err))
+    sha256 = file_sha256(path)[:12]
+    if state is not None:
+        refuse_resume_on_other_data(out, path, sha256)
     out.mkdir(parents=True, exist_ok=True)
     cfg.dataset = str(path)
     try:
         run = build_run(cfg, data, learners)
     except ValueError as err:
         fail(str(err))
-    write_json(dataclasses.asdict(cfg) | {"dataset_sha256": file_sha256(path)[:12]}, out / "config.json")
+    write_json(dataclasses.asdict(cfg) | {"dataset_sha256": sha256}, out / "config.json")
     if state is not None:
         run.restore(state)
     print(f"{cfg.task}: {run.buffer.size} transitions from {path}; kappa {cfg.cost_limit}, {cfg.learner}: "

@@ -556,6 +556,20 @@ def test_a_run_stopped_anywhere_resumes_to_the_same_progress_csv(dataset, tmp_pa
             json.loads((tmp_path / "split" / "eval.json").read_text()))
 
 
+def test_a_resume_on_another_file_at_the_runs_data_path_is_refused_in_one_line(tmp_path, capsys):
+    """A new machine rebuilds a dataset at the same path, and builds differ between CPUs: a resume checks the
+    file's sha256 against the one the run started on."""
+    path, out = write_dataset(tmp_path / "data.hdf5"), tmp_path / "run"
+    carl.main(["--dataset", str(path), "--steps", "20", "--eval-every", "1000", "--out", str(out), *SMALL])
+    write_dataset(path, seed=1)  # another file at the same path
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        carl.main(["--resume", str(out), "--steps", "40"])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and err.count("\n") == 1 and "resuming would train on two datasets" in err
+    assert [int(r["step"]) for r in read_progress(out)] == [20]  # nothing written
+
+
 def test_a_run_saved_under_an_earlier_option_name_resumes(dataset, tmp_path):
     """Checkpoints of earlier versions name K policy_updates; they resume as backbone_updates."""
     common = ["--dataset", str(dataset), "--eval-every", "1000", "--checkpoint-every", "50", *SMALL]
