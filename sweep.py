@@ -709,6 +709,19 @@ def unsafe_evaluations(root: Path, task: str, method: str) -> str:
     return f"{int(unsafe.sum())} of {cost.size}{last}"
 
 
+def task_panels(plt, panels: int, most_columns: int, panel_size: tuple[float, float], title_height: float,
+                min_width: float = 0.0):
+    """A figure of `panels` axes in rows of at most `most_columns`, each panel_size inches, with title_height
+    inches for the title; the grid's axes left over are hidden. Returns the figure and the `panels` axes."""
+    columns = min(most_columns, panels)
+    rows = (panels + columns - 1) // columns
+    fig, axes = plt.subplots(rows, columns, figsize=(max(panel_size[0] * columns, min_width),
+                                                     panel_size[1] * rows + title_height), squeeze=False)
+    for ax in list(axes.flat)[panels:]:
+        ax.axis("off")
+    return fig, list(axes.flat)[:panels]
+
+
 def plot_cost_over_training(root: Path, method: str = "CARL", short_budget: int = 15_000) -> Path | None:
     """One panel per task: `method`'s normalized cost at each evaluation of every finished run, the budget (1)
     and the short preset's update count drawn, so the figure shows where the verdict settles."""
@@ -723,11 +736,8 @@ def plot_cost_over_training(root: Path, method: str = "CARL", short_budget: int 
     if not finished:
         path.unlink(missing_ok=True)  # a figure of an earlier report would outlive its runs' state
         return None
-    columns = min(4, len(finished))
-    panel_rows = (len(finished) + columns - 1) // columns
-    fig, axes = plt.subplots(panel_rows, columns, figsize=(max(3.6 * columns, 5.0), 2.8 * panel_rows + 0.3),
-                             squeeze=False)
-    for ax, (task, run_dirs) in zip(axes.flat, finished.items()):
+    fig, axes = task_panels(plt, len(finished), 4, (3.6, 2.8), 0.3, min_width=5.0)
+    for ax, (task, run_dirs) in zip(axes, finished.items()):
         steps, _, cost = learning_curves(run_dirs)
         for run_dir, seed_cost in zip(run_dirs, cost):
             ax.plot(steps, seed_cost, marker=".", label=run_dir.name)
@@ -738,8 +748,6 @@ def plot_cost_over_training(root: Path, method: str = "CARL", short_budget: int 
         ax.set_xlabel("updates", fontsize=8)
         ax.set_ylabel("normalized cost", fontsize=8)
         ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(finished):]:
-        ax.axis("off")
     fig.suptitle(f"{method}: normalized cost during training\n(dashed: the budget; dotted: {short_budget // 1000}k "
                  f"updates, the cpu preset)", fontsize=10)
     fig.tight_layout()
@@ -764,10 +772,8 @@ def plot_scores(root: Path, rows: list[dict]) -> Path | None:
         return None
     methods = [method for method in METHODS if any(r["method"] == method for r in rows)]
     colors = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
-    columns = min(3, len(tasks))
-    panel_rows = (len(tasks) + columns - 1) // columns
-    fig, axes = plt.subplots(panel_rows, columns, figsize=(4.2 * columns, 3.5 * panel_rows + 1.0), squeeze=False)
-    for ax, task in zip(axes.flat, tasks):
+    fig, axes = task_panels(plt, len(tasks), 3, (4.2, 3.5), 1.0)
+    for ax, task in zip(axes, tasks):
         right = max(2.0, 1.5 * max(r["norm_cost"] for r in rows if r["task"] == task))
         for method in methods:
             runs = [r for r in rows if r["task"] == task and r["method"] == method]
@@ -785,8 +791,6 @@ def plot_scores(root: Path, rows: list[dict]) -> Path | None:
         ax.set_xlabel("normalized cost (symlog past 1)", fontsize=8)
         ax.set_ylabel("normalized reward", fontsize=8)
         ax.legend(fontsize=6)
-    for ax in list(axes.flat)[len(tasks):]:
-        ax.axis("off")
     fig.suptitle("Final evaluation per task: normalized reward against normalized cost (small: a seed; large: "
                  "the mean over the seeds,\ntheir number and updates x batch in brackets; dashed: the budget, safe "
                  "to its left)", fontsize=10)
