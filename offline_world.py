@@ -281,13 +281,20 @@ class ActionRange:
             return None
         return cls(actions.min(axis=0).astype(np.float32), actions.max(axis=0).astype(np.float32))
 
+    @property
+    def center(self) -> np.ndarray:
+        return (self.high + self.low) / 2
+
+    @property
+    def half_width(self) -> np.ndarray:
+        return (self.high - self.low) / 2
+
     def to_unit(self, actions: np.ndarray) -> np.ndarray:
-        half_width = (self.high - self.low) / 2
-        half_width = np.where(half_width > 0, half_width, 1.0)  # a constant dimension maps to 0
-        return ((actions - (self.high + self.low) / 2) / half_width).astype(np.float32)
+        scale = np.where(self.half_width > 0, self.half_width, 1.0)  # a constant dimension maps to 0
+        return ((actions - self.center) / scale).astype(np.float32)
 
     def from_unit(self, actions: np.ndarray) -> np.ndarray:
-        return ((self.high + self.low) / 2 + actions * (self.high - self.low) / 2).astype(np.float32)
+        return (self.center + actions * self.half_width).astype(np.float32)
 
 
 def save_dataset(path: str | Path, data: dict[str, np.ndarray], attrs: dict | None = None) -> Path:
