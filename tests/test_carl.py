@@ -646,6 +646,17 @@ def test_an_action_range_maps_onto_the_unit_box_and_back_and_leaves_unit_actions
     assert world.ActionRange.of(np.clip(actions, -1, 1)) is None  # already in the actors' range: used as is
 
 
+@given(arrays(np.float32, st.tuples(st.integers(1, 20), st.integers(1, 4)), elements=st.floats(-1e3, 1e3, width=32)))
+def test_any_actions_map_into_the_unit_box_and_back(actions):
+    action_range = world.ActionRange.of(actions)
+    if action_range is None:
+        assert np.abs(actions).max() <= 1 + 1e-6
+        return
+    unit = action_range.to_unit(actions)
+    assert np.abs(unit).max() <= 1 + 1e-5
+    np.testing.assert_allclose(action_range.from_unit(unit), actions, rtol=1e-5, atol=1e-3)
+
+
 def test_the_offline_estimate_is_the_cost_critics_mean_at_the_first_states_against_the_budget():
     first_obs = torch.tensor([[1.0], [3.0]])
     cost_critic = lambda obs, actions: obs[:, 0] + actions[:, 0]  # noqa: E731
