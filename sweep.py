@@ -515,9 +515,9 @@ def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: P
                   paper: Path | None = PAPER_TABLE) -> list[dict]:
     """results.csv, table.md, safety.md and the plots of the runs under `root`; the tables, results.csv and
     scores.png also hold the rows of the `merge` files that merge_results keeps (the other plots only the runs
-    here). With `short`, a
-    results.csv of a shorter budget, also budget.md: each task's CARL verdict here beside the one there. With
-    `paper`, the paper's Table 1 values (read_paper_table), also paper.md: this project's verdicts beside them."""
+    here). With `short`, a results.csv of a shorter budget, also budget.md: each task's CARL verdict here beside
+    the one there. With `paper`, the paper's Table 1 values (read_paper_table), also paper.md: this project's
+    verdicts beside them."""
     local = collect_results(root)
     rows = merge_results(local, [read_results(path) for path in merge])
     with (root / "results.csv").open("w", newline="") as f:
