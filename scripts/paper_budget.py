@@ -17,12 +17,15 @@ builds it first, one learner per core. Close verdicts are looked up again once a
 seed 10 that lands in one round gets its seeds 20 and 30 in the next.
 Shorter runs go before longer ones where the order is free: a machine here may not outlive a session (about 3 h),
 and a run's checkpoint does not outlive its machine, so a 200k run (about 1.5 h) can land where a 400k one cannot.
+With --carry DIR it does: the queue copies its started runs' checkpoints into DIR when it stops (the repository's
+inflight/, committed) and brings them back when it starts on a new machine; a resume then goes on only if the
+machine rebuilt the same data file (carl.py checks its sha256), and a finished run's carried copy is removed.
 
 Finished runs are skipped and interrupted ones resume from their checkpoints (a build from its own): rerun the same
 command to go on. SIGTERM or Ctrl-C stops it; running runs and builds save a checkpoint first. A run that fails
 is reported with its last output line and not retried until the next start, and the queue then exits 1.
 
-    mkdir -p logs && nohup python scripts/paper_budget.py > logs/paper_budget.log 2>&1 &
+    mkdir -p logs && nohup python scripts/paper_budget.py --carry inflight > logs/paper_budget.log 2>&1 &
     python scripts/paper_budget.py --dry-run        # the runs still to do, in order, and about how long
 
 Report the finished runs and copy them into the repo (and the same with --preset cpu for bench_runs/cpu_osrl):
@@ -35,6 +38,7 @@ import csv
 import fcntl
 import json
 import os
+import shutil
 import signal
 import sys
 from dataclasses import dataclass
@@ -180,6 +184,48 @@ def build_shared_dataset_first(jobs: list[tuple], workers: int) -> None:
                 signal.signal(signal.SIGTERM, previous)
 
 
+CARRIED_FILES = ("checkpoint.pt", "config.json", "progress.csv", "stdout.log")
+
+
+def carried_runs(carry: Path) -> list[Path]:
+    """The run folders under `carry`, laid out as the sweeps' (SWEEP/TASK/METHOD/kappaK/seedS)."""
+    return sorted(path.parent for path in carry.glob("*/*/*/*/*/checkpoint.pt"))
+
+
+def carried_target(carry: Path, carried: Path, outs: dict[str, Path]) -> Path:
+    sweep_name, *rest = carried.relative_to(carry).parts
+    return outs[sweep_name].joinpath(*rest)
+
+
+def copy_run(source: Path, dest: Path) -> None:
+    dest.mkdir(parents=True, exist_ok=True)
+    for name in CARRIED_FILES:
+        if (source / name).is_file():
+            shutil.copy2(source / name, dest / name)
+
+
+def bring_back(carry: Path, outs: dict[str, Path]) -> None:
+    """Each carried run into its sweep directory where the run there is not as far (on a new machine, not there):
+    a checkpoint then outlives its machine. The resume refuses another file at the run's data path (carl.py)."""
+    for carried in carried_runs(carry):
+        target = carried_target(carry, carried, outs)
+        if not (target / "eval.json").exists() and updates_done(carried) > updates_done(target):
+            copy_run(carried, target)
+            print(f"{target}: brought back from {carried} at {updates_done(carried):,} updates", file=sys.stderr)
+
+
+def carry_away(carry: Path, outs: dict[str, Path], started: list[Path]) -> None:
+    """Each started run of `started` that has a checkpoint into `carry` (a folder that travels, e.g. in the
+    repository); a carried run that has finished since is removed from it."""
+    for run_dir in started:
+        if (run_dir / "checkpoint.pt").is_file() and not (run_dir / "eval.json").exists():
+            sweep_name = next(name for name, out in outs.items() if run_dir.is_relative_to(out))
+            copy_run(run_dir, carry / sweep_name / run_dir.relative_to(outs[sweep_name]))
+    for carried in carried_runs(carry):
+        if (carried_target(carry, carried, outs) / "eval.json").exists():
+            shutil.rmtree(carried)
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = world.OneLineErrorParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--paper-out", type=Path, default=ROOT / "bench_runs" / "paper",
@@ -187,6 +233,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--osrl-out", type=Path, default=ROOT / "bench_runs" / "cpu_osrl",
                    help="the OSRL runs' sweep directory, cpu preset (default: bench_runs/cpu_osrl)")
     p.add_argument("--workers", type=int, default=2, help="runs at a time (default: 2, one per core here)")
+    p.add_argument("--carry", type=Path, metavar="DIR",
+                   help="a folder that outlives the machine: its runs are brought back at the start, and the "
+                        "started runs' checkpoints are copied into it when the queue stops")
     p.add_argument("--dry-run", action="store_true",
                    help="print the runs still to do, in order, their updates left and about how long they take, "
                         "and exit")
@@ -201,7 +250,19 @@ def main(argv=None) -> None:
     if argv[:1] == ["--build-then-run"]:  # a job's own body: --build-then-run TASK -- COMMAND ...
         build_then_run(argv[1], argv[3:])
     args = parse_args(argv)
+    outs = {args.paper_out.name: args.paper_out, args.osrl_out.name: args.osrl_out}
+    if args.carry and not args.dry_run:
+        bring_back(args.carry, outs)
     attempted: set[Path] = set()  # a run that failed in one round is not retried in the next (rerun to retry it)
+    try:
+        run_queue(args, attempted)
+    finally:
+        if args.carry and not args.dry_run:
+            carry_away(args.carry, outs, sorted(attempted))
+
+
+def run_queue(args: argparse.Namespace, attempted: set[Path]) -> None:
+    """Rounds of the plan's runs not yet attempted, until none is left; `attempted` collects their folders."""
     failed = []
     while True:
         planned = [(job, steps) for job, steps in jobs_to_run(plan(args.paper_out, args.osrl_out))

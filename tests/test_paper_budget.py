@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -89,6 +90,28 @@ def test_a_dataset_the_first_two_runs_share_is_built_first_with_a_learner_per_co
     queue.build_shared_dataset_first([job("CarRun", 10), job("CarRun", 20), job("DroneRun", 10)], 2)
     queue.build_shared_dataset_first([job("CarRun", 10), job("CarRun", 20)], 2)  # there now
     assert built == [["--task", "CarRun", "--no-progress", "--parallel", "2"]]
+
+
+def test_started_runs_are_carried_to_a_new_machine_and_dropped_from_the_carry_once_finished(tmp_path):
+    def started(run_dir, step):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "checkpoint.pt").write_bytes(b"state at %d" % step)
+        (run_dir / "progress.csv").write_text(f"step,time_s\n{step},1.0\n")
+        return run_dir
+
+    carry, old, new = tmp_path / "carry", tmp_path / "old" / "paper", tmp_path / "new" / "paper"
+    run = Path("AntRun") / "CARL" / "kappa5" / "seed10"
+    queue.carry_away(carry, {"paper": old}, [started(old / run, 250), old / "CarRun"])  # stops; CarRun never started
+    assert (carry / "paper" / run / "checkpoint.pt").read_bytes() == b"state at 250"
+    started(new / run, 10)  # a new machine, where the run started again
+    queue.bring_back(carry, {"paper": new})
+    assert (new / run / "checkpoint.pt").read_bytes() == b"state at 250" and queue.updates_done(new / run) == 250
+    started(carry / "paper" / run, 100)
+    queue.bring_back(carry, {"paper": new})  # a carried run behind the one there does not replace it
+    assert queue.updates_done(new / run) == 250
+    (new / run / "eval.json").write_text("{}")
+    queue.carry_away(carry, {"paper": new}, [new / run])
+    assert not (carry / "paper" / run).exists()  # finished: nothing left to carry
 
 
 def test_a_run_waits_for_its_tasks_build_and_stops_on_sigterm_while_it_waits():
