@@ -737,6 +737,7 @@ class Run:
                 "learner": self.learner.state_dict(), "actor": self.learner.actor.state_dict(),
                 "obs_mean": self.buffer.obs_mean, "obs_std": self.buffer.obs_std,
                 "dims": (self.task.obs_dim, self.task.act_dim),  # what --task custom's policy is rebuilt with
+                "max_steps": self.task.max_steps,  # and its T (the file's longest episode), for --threshold discounted
                 "action_range": None if self.action_range is None else dataclasses.astuple(self.action_range),
                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "version": __version__}
@@ -917,7 +918,9 @@ def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory
     p.add_argument("--resume", metavar="DIR",
                    help="continue the run in DIR from its checkpoint with its saved settings (--steps may "
                         "extend it; --device and --threads are this command's)")
-    p.add_argument("--eval-only", action="store_true", help="evaluate --checkpoint and exit")
+    p.add_argument("--eval-only", action="store_true",
+                   help="evaluate --checkpoint and exit; with the cost critic's estimate at the first states of "
+                        "--dataset FILE, else of the run's own file (custom data: the estimate alone)")
     p.add_argument("--checkpoint", metavar="PATH", help="checkpoint for --eval-only")
     p.add_argument("--video", metavar="GIF", help="with --eval-only: also save the first evaluation episode as an "
                                                   "animated GIF (Bullet tasks render on the CPU, about 0.2 s a frame)")
@@ -1003,30 +1006,48 @@ def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
         raise ValueError(f"{checkpoint}: {err}") from None
 
 
+def data_estimate(state: dict, cfg: Config, policy: EnvPolicy, cost_critic: CostCritic | None, path: str | None,
+                  task: Task | None) -> dict:
+    """offline_cost_estimate at the first states of the file at `path` (the run's own or --dataset's; task None:
+    custom data, checked against the policy's sizes); {} without a cost critic or a file."""
+    if cost_critic is None or path is None:
+        return {}
+    try:
+        data = load_dataset(path, task)
+    except DataError as err:
+        fail(str(err))
+    obs_dim = checkpoint_dims(state)[0]
+    if data["observations"].shape[1] != obs_dim:
+        fail(f"{path}: observations of {data['observations'].shape[1]} dimensions, and the policy's are {obs_dim}")
+    first_obs = policy.normalize(data["observations"][episode_starts(data)])
+    horizon = task.max_steps if task else state.get("max_steps", get_task(CUSTOM, data).max_steps)
+    return offline_cost_estimate(cost_critic, policy.actor, first_obs, relabel_budget(cfg, horizon))
+
+
 def eval_only(args: argparse.Namespace) -> None:
     state = load_checkpoint(Path(args.checkpoint))
     cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes,
                                        "eval_workers": args.eval_workers}))
-    if cfg.task == CUSTOM:
-        fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on; its eval.json holds the cost "
-             f"critic's estimate, and carl.load_policy gives its policy")
-    task = get_task(cfg.task)
-    if env_missing(task):
+    task = None if cfg.task == CUSTOM else get_task(cfg.task)
+    if task is None and args.video:
+        fail(f"--video: a run on {CUSTOM} data has no env to play an episode in")
+    if task is not None and env_missing(task):
         fail(env_missing(task))
     try:
         policy = policy_from_checkpoint(state, args.device)
     except ValueError as err:
         fail(f"{args.checkpoint}: {err}")
-    cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
     cost_critic = cost_critic_from_checkpoint(state, args.device)  # for the Monte-Carlo check of FQE, as in training
-    cost_q = EnvCostQ(cost_critic.net, policy.normalize) if cost_critic is not None else None
-    result = evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, cost_q=cost_q,
-                      gamma=cfg.gamma, workers=cfg.eval_workers)
-    if cost_critic is not None and cfg.dataset and Path(cfg.dataset).is_file():  # and the estimate from the data
-        data = load_dataset(cfg.dataset, task)
-        first_obs = policy.normalize(data["observations"][episode_starts(data)])
-        budget = relabel_budget(cfg, task.max_steps)
-        result = offline_cost_estimate(cost_critic, policy.actor, first_obs, budget) | result
+    own_file = cfg.dataset if cfg.dataset and Path(cfg.dataset).is_file() else None  # not there on another machine
+    result = data_estimate(state, cfg, policy, cost_critic, args.dataset or own_file, task)  # from the data
+    if task is None and not result:
+        fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on, and its estimate needs a "
+             f"cost critic and a data file (--dataset FILE)")
+    if task is not None:
+        cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
+        cost_q = EnvCostQ(cost_critic.net, policy.normalize) if cost_critic is not None else None
+        result |= evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, cost_q=cost_q,
+                           gamma=cfg.gamma, workers=cfg.eval_workers)
     print(json.dumps(result))
     if args.video:
         try:

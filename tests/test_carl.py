@@ -586,7 +586,7 @@ def test_a_run_saved_under_an_earlier_option_name_resumes(dataset, tmp_path):
 def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estimate(tmp_path, capsys):
     """--task custom: a file of dimensions no task has, and no env. Training runs no evaluation; eval.json holds
     Q_c(s_0, pi(s_0)) at the data's first states against kappa; the policy is rebuilt at the file's dimensions;
-    the run resumes; --eval-only is refused in one line."""
+    the run resumes; --eval-only gives the estimate again, at the first states of the run's file or another's."""
     rng = np.random.default_rng(0)
     n, horizon = 600, 150  # 4 episodes of 150 steps, 5-dimensional observations, 3-dimensional actions
     data = {"observations": rng.normal(size=(n, 5)), "next_observations": rng.normal(size=(n, 5)),
@@ -608,10 +608,24 @@ def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estima
     assert png_size(out / "training.png") == (600, 400)  # one panel: the cost critic (no evaluations)
     assert carl.load_policy(out / "checkpoint.pt")(np.zeros(5)).shape == (3,)
     carl.main(["--resume", str(out), "--steps", "60"])
-    assert json.loads((out / "eval.json").read_text())["steps"] == 60
+    final = json.loads((out / "eval.json").read_text())
+    assert final["steps"] == 60
+    capsys.readouterr()
+    carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt")])  # the estimate again, on the run's file
+    estimate = json.loads(capsys.readouterr().out.splitlines()[0])
+    assert estimate == {key: final[key] for key in estimate} and estimate["first_states"] == 4
+    other = world.save_dataset(tmp_path / "later.hdf5", {key: value[:300] for key, value in data.items()})
+    carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--dataset", str(other)])
+    assert json.loads(capsys.readouterr().out.splitlines()[0])["first_states"] == 2  # at that file's first states
+    for argv, message in ((["--dataset", "/nonexistent"], "no such file"),
+                          (["--video", str(tmp_path / "a.gif")], "no env to play an episode in")):
+        with pytest.raises(SystemExit) as stop:
+            carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt"), *argv])
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+    path.unlink()  # the run's own file gone, and none given
     with pytest.raises(SystemExit) as stop:
         carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt")])
-    assert stop.value.code == 2 and "no env to be evaluated on" in capsys.readouterr().err
+    assert stop.value.code == 2 and "its estimate needs a cost critic and a data file" in capsys.readouterr().err
 
 
 def test_custom_actions_outside_the_tanh_range_are_trained_on_rescaled_and_acted_in_the_datas_units(tmp_path,
