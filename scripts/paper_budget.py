@@ -19,7 +19,8 @@ Shorter runs go before longer ones where the order is free: a machine here may n
 and a run's checkpoint does not outlive its machine, so a 200k run (about 1.5 h) can land where a 400k one cannot.
 With --carry DIR it does: the queue copies its started runs' checkpoints into DIR when it stops (the repository's
 inflight/, committed) and brings them back when it starts on a new machine; a resume then goes on only if the
-machine rebuilt the same data file (carl.py checks its sha256), and a finished run's carried copy is removed.
+machine rebuilt the same data file (carl.py checks its sha256; at its next start the queue sets a run on another
+file aside, renamed <seed>.on-<sha256>, to start again), and a finished run's carried copy is removed.
 
 Finished runs are skipped and interrupted ones resume from their checkpoints (a build from its own): rerun the same
 command to go on. SIGTERM or Ctrl-C stops it; running runs and builds save a checkpoint first. A run that fails
@@ -90,9 +91,10 @@ def plan(paper: Path, osrl: Path) -> list[Stage]:
                      for method in ("CPQ", "COptiDICE", "CDT")]
 
 
-def jobs_to_run(stages: list[Stage]) -> list[tuple[tuple, int]]:
+def jobs_to_run(stages: list[Stage], set_aside: bool = False) -> list[tuple[tuple, int]]:
     """The stages' runs not finished yet, in order, each once: sweep.run_sweep's job (spec, command, run directory)
-    and the run's updates in all. A job's command builds its task's dataset first if it is missing."""
+    and the run's updates in all. A job's command builds its task's dataset first if it is missing. With
+    `set_aside`, a started run on another file than its task's is set aside to start again."""
     jobs = {}
     for stage in stages:
         preset = sweep.PRESETS[stage.preset]
@@ -101,10 +103,28 @@ def jobs_to_run(stages: list[Stage]) -> list[tuple[tuple, int]]:
             if run_dir in jobs or sweep.finished(run_dir, steps):
                 continue
             data = collect.find_dataset(spec.task, build=False)
+            if set_aside:
+                set_aside_if_on_other_data(run_dir, data)
             run = sweep.command_for(spec, preset, data, run_dir, preset["steps"])
             job = (spec, [sys.executable, __file__, "--build-then-run", spec.task, "--", *run], run_dir)
             jobs[run_dir] = (job, steps)
     return list(jobs.values())
+
+
+def set_aside_if_on_other_data(run_dir: Path, data: Path) -> None:
+    """A started run whose data file is not the one now at its task's path (a machine with another CPU builds
+    another file) cannot resume (carl.py refuses it): its folder is renamed <name>.on-<sha256>, so that the run
+    starts again from 0 on this file."""
+    config = run_dir / "config.json"
+    if not ((run_dir / "checkpoint.pt").is_file() and config.is_file() and data.is_file()):
+        return
+    started_on = json.loads(config.read_text()).get("dataset_sha256")
+    if started_on and started_on != world.file_sha256(data)[:12]:
+        aside = run_dir.with_name(f"{run_dir.name}.on-{started_on}")
+        shutil.rmtree(aside, ignore_errors=True)
+        run_dir.rename(aside)
+        print(f"{run_dir}: started on another data file ({started_on}); set aside as {aside.name}, starts again",
+              file=sys.stderr)
 
 
 def last_row(run_dir: Path) -> dict | None:
@@ -265,7 +285,8 @@ def run_queue(args: argparse.Namespace, attempted: set[Path]) -> None:
     """Rounds of the plan's runs not yet attempted, until none is left; `attempted` collects their folders."""
     failed = []
     while True:
-        planned = [(job, steps) for job, steps in jobs_to_run(plan(args.paper_out, args.osrl_out))
+        stages = plan(args.paper_out, args.osrl_out)
+        planned = [(job, steps) for job, steps in jobs_to_run(stages, set_aside=not args.dry_run)
                    if job[2] not in attempted]
         jobs = [job for job, _ in planned]
         if args.dry_run:

@@ -114,6 +114,19 @@ def test_started_runs_are_carried_to_a_new_machine_and_dropped_from_the_carry_on
     assert not (carry / "paper" / run).exists()  # finished: nothing left to carry
 
 
+def test_a_run_started_on_another_machines_file_is_set_aside_to_start_again(tmp_path):
+    data = carrun_dataset()
+    run_dir = tmp_path / "CarRun" / "CARL" / "kappa5" / "seed10"
+    run_dir.mkdir(parents=True)
+    (run_dir / "checkpoint.pt").write_bytes(b"state")
+    (run_dir / "config.json").write_text(json.dumps({"dataset_sha256": world.file_sha256(data)[:12]}))
+    queue.set_aside_if_on_other_data(run_dir, data)
+    assert (run_dir / "checkpoint.pt").exists()  # its own file: it resumes
+    (run_dir / "config.json").write_text(json.dumps({"dataset_sha256": "0123456789ab"}))
+    queue.set_aside_if_on_other_data(run_dir, data)
+    assert not run_dir.exists() and (run_dir.parent / "seed10.on-0123456789ab" / "checkpoint.pt").exists()
+
+
 def test_a_run_waits_for_its_tasks_build_and_stops_on_sigterm_while_it_waits():
     import fcntl
 
