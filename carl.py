@@ -1020,7 +1020,10 @@ def data_estimate(state: dict, cfg: Config, policy: EnvPolicy, cost_critic: Cost
     if data["observations"].shape[1] != obs_dim:
         fail(f"{path}: observations of {data['observations'].shape[1]} dimensions, and the policy's are {obs_dim}")
     first_obs = policy.normalize(data["observations"][episode_starts(data)])
-    horizon = task.max_steps if task else state.get("max_steps", get_task(CUSTOM, data).max_steps)
+    if task is not None:
+        horizon = task.max_steps
+    else:  # the training file's T, kept in checkpoints since 2026-12-23; before, this file's
+        horizon = state["max_steps"] if "max_steps" in state else get_task(CUSTOM, data).max_steps
     return offline_cost_estimate(cost_critic, policy.actor, first_obs, relabel_budget(cfg, horizon))
 
 
@@ -1040,10 +1043,11 @@ def eval_only(args: argparse.Namespace) -> None:
     cost_critic = cost_critic_from_checkpoint(state, args.device)  # for the Monte-Carlo check of FQE, as in training
     own_file = cfg.dataset if cfg.dataset and Path(cfg.dataset).is_file() else None  # not there on another machine
     result = data_estimate(state, cfg, policy, cost_critic, args.dataset or own_file, task)  # from the data
-    if task is None and not result:
-        fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on, and its estimate needs a "
-             f"cost critic and a data file (--dataset FILE)")
-    if task is not None:
+    if task is None:
+        if not result:
+            fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on, and its estimate needs "
+                 f"a cost critic and a data file (--dataset FILE)")
+    else:
         cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
         cost_q = EnvCostQ(cost_critic.net, policy.normalize) if cost_critic is not None else None
         result |= evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, cost_q=cost_q,
