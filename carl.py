@@ -549,9 +549,8 @@ def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed:
 
     With `cost_q`, also the Monte-Carlo check of FQE: the mean of Q_c(s_t, pi(s_t)) over the visited states
     against the mean discounted cost the policy collected from them (cut at the episode's end), and the same at
-    the first states alone. Episode i is
-    seeded with seed + i; with `workers` > 1 the episodes are split into that many blocks, each played in a
-    fresh env by a worker process.
+    the first states alone. Episode i is seeded with seed + i; with `workers` > 1 the episodes are split into that
+    many blocks, each played in a fresh env by a worker process.
     """
     seeds = [seed + episode for episode in range(episodes)]
     if workers > 1:
