@@ -771,8 +771,9 @@ def plot_scores(root: Path, rows: list[dict]) -> Path | None:
         path.unlink(missing_ok=True)
         return None
     methods = [method for method in METHODS if any(r["method"] == method for r in rows)]
-    colors = dict(zip(methods, plt.rcParams["axes.prop_cycle"].by_key()["color"] * 3))
-    fig, axes = task_panels(plt, len(tasks), 3, (4.2, 3.5), 1.0)
+    colors = dict(zip(methods, plt.get_cmap("tab10" if len(methods) <= 10 else "tab20").colors))
+    title_height = 0.7
+    fig, axes = task_panels(plt, len(tasks), 3, (4.2, 3.5), title_height)
     for ax, task in zip(axes, tasks):
         right = max(2.0, 1.5 * max(r["norm_cost"] for r in rows if r["task"] == task))
         for method in methods:
@@ -794,7 +795,7 @@ def plot_scores(root: Path, rows: list[dict]) -> Path | None:
     fig.suptitle("Final evaluation per task: normalized reward against normalized cost (small: a seed; large: "
                  "the mean over the seeds,\ntheir number and updates x batch in brackets; dashed: the budget, safe "
                  "to its left)", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - title_height / fig.get_figheight()))  # the title above the panels
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path

@@ -157,7 +157,7 @@ def test_scores_figure_has_a_panel_per_task_and_goes_with_its_rows(tmp_path):
             row("CARL", 0.2, 12.0) | {"task": "BallRun"}, row("CARL", 0.2, 0.1) | {"cost_limit": 10.0}]
     rows = [r | {"steps": 200_000, "batch_size": 512} for r in rows]
     path = sweep.plot_scores(tmp_path, rows)
-    assert path == tmp_path / "scores.png" and png_size(path) == (840, 450)  # two panels side by side
+    assert path == tmp_path / "scores.png" and png_size(path) == (840, 420)  # two panels side by side
     assert sweep.plot_scores(tmp_path, [r for r in rows if r["cost_limit"] == 10.0]) is None  # no run at kappa 5
     assert not path.exists()  # an earlier figure does not outlive its rows
 
