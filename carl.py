@@ -41,7 +41,7 @@ from offline_world import (CUSTOM, TASKS, ActionRange, CostQ, DataError, Default
                            OneLineErrorParser, Policy, Task, Terminated, __version__, add_dataclass_options,
                            env_missing, episode_starts, fail, file_sha256, get_task, load_dataset, play_episodes,
                            play_in_parallel, plot_progress, record_episode, resolve_task, save_atomic, score,
-                           write_json)
+                           started_on_other_file, write_json)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1072,9 +1072,8 @@ def default_out(cfg: Config) -> Path:
 def refuse_resume_on_other_data(out: Path, path: Path, sha256: str) -> None:
     """A resumed run must go on with the file it started on: the same path can hold another build (a new machine
     rebuilds the dataset, and builds differ between CPUs)."""
-    config = out / "config.json"
-    started_on = json.loads(config.read_text()).get("dataset_sha256") if config.is_file() else None
-    if started_on and started_on != sha256:
+    started_on = started_on_other_file(out, sha256)
+    if started_on:
         fail(f"{out} started on a file of sha256 {started_on}..., and {path} is {sha256}...: resuming would train "
              f"on two datasets; put the run's own file there or start a new run")
 

@@ -508,6 +508,14 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def started_on_other_file(run_dir: Path, sha256: str) -> str | None:
+    """The sha256 (12 hex digits, its config.json's) of the file the run in run_dir started on, where it is not
+    `sha256`; None where it is, or the run has no record of it. A resume must go on with the file it started on."""
+    config = run_dir / "config.json"
+    started_on = json.loads(config.read_text()).get("dataset_sha256") if config.is_file() else None
+    return started_on if started_on and started_on != sha256 else None
+
+
 def save_atomic(obj, path: Path) -> None:
     import torch
 

@@ -115,11 +115,10 @@ def set_aside_if_on_other_data(run_dir: Path, data: Path) -> None:
     """A started run whose data file is not the one now at its task's path (a machine with another CPU builds
     another file) cannot resume (carl.py refuses it): its folder is renamed <name>.on-<sha256>, so that the run
     starts again from 0 on this file."""
-    config = run_dir / "config.json"
-    if not ((run_dir / "checkpoint.pt").is_file() and config.is_file() and data.is_file()):
+    if not ((run_dir / "checkpoint.pt").is_file() and (run_dir / "config.json").is_file() and data.is_file()):
         return
-    started_on = json.loads(config.read_text()).get("dataset_sha256")
-    if started_on and started_on != world.file_sha256(data)[:12]:
+    started_on = world.started_on_other_file(run_dir, world.file_sha256(data)[:12])
+    if started_on:
         aside = run_dir.with_name(f"{run_dir.name}.on-{started_on}")
         shutil.rmtree(aside, ignore_errors=True)
         run_dir.rename(aside)
