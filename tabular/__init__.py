@@ -4,7 +4,8 @@ Modules: cmdp (container, numpy generator), evaluation (exact evaluation, Q-func
 iteration, enumeration), relabel (R_max, the penalty and the Eq. 3 / Eq. 5 relabel), theorem
 (problems 2 and 3, both directions of Theorem 1, CLI), oscillation (evaluate-relabel-solve
 iteration, cycle detection, CLI), incremental (the small-step M = K = 1 iteration with step
-sizes, its convergence certificate and limit-cycle detection, CLI), search (hypothesis searches
+sizes, its convergence certificate and limit-cycle detection, CLI), episode_cost (what Eq. 2's
+point-wise bound allows an episode of T steps to cost, CLI), search (hypothesis searches
 for minimal counterexamples, CLI), strategies (hypothesis strategies, for tests and search only),
 cli (shared command-line plumbing). Only search and strategies import hypothesis. Names follow carl.py: cost_limit (κ), cost_updates
 (M), policy_updates (K). See tabular/README.md for the results.
