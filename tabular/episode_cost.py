@@ -59,7 +59,7 @@ def tightest_costs(budget, gamma, horizon: int) -> np.ndarray:
                     dtype=object if isinstance(budget, Fraction) else float)
 
 
-def expected_episode_cost(cmdp: CMDP, policy, start: int, horizon: int) -> tuple[float, float]:
+def episode_cost_and_reached_bound(cmdp: CMDP, policy, start: int, horizon: int) -> tuple[float, float]:
     """For a deterministic policy from `start`: the expected undiscounted cost of an episode of `horizon` steps, and
     the largest Q_c^π(s, π(s)) (untruncated) over the states it can reach in that episode."""
     stack = as_policy_stack(policy)

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from tabular.cmdp import CMDP
-from tabular.episode_cost import (DSRL_HORIZONS, constant_cost_factor, cost_to_go, episode_factor,
-                                  expected_episode_cost, guaranteeing_budget, horizon_table, main, per_step_budget,
+from tabular.episode_cost import (DSRL_HORIZONS, constant_cost_factor, cost_to_go, episode_cost_and_reached_bound,
+                                  episode_factor, guaranteeing_budget, horizon_table, main, per_step_budget,
                                   tightest_costs)
 from tabular.strategies import cmdps
 
@@ -56,7 +56,7 @@ def test_the_factors_at_dsrls_horizons():
 def test_a_point_wise_bound_on_reached_states_bounds_the_expected_episode_cost(cmdp, policy_seed, horizon, data):
     policy = np.random.default_rng(policy_seed).integers(cmdp.n_actions, size=cmdp.n_states)
     start = data.draw(st.integers(0, cmdp.n_states - 1))
-    episode_cost, largest = expected_episode_cost(cmdp, policy, start, horizon)
+    episode_cost, largest = episode_cost_and_reached_bound(cmdp, policy, start, horizon)
     assert episode_cost <= largest * episode_factor(cmdp.gamma, horizon) + 1e-9
 
 
@@ -67,8 +67,8 @@ def test_a_chain_episode_reaches_the_bound():
     P[np.arange(horizon), 0, np.arange(1, horizon + 1)] = 1
     P[horizon, 0, horizon] = 1
     c = np.append(tightest_costs(budget, gamma, horizon), 0.0)[:, None]
-    episode_cost, largest = expected_episode_cost(CMDP(P, np.zeros_like(c), c, gamma, budget), [0] * (horizon + 1), 0,
-                                                  horizon)
+    chain = CMDP(P, np.zeros_like(c), c, gamma, budget)
+    episode_cost, largest = episode_cost_and_reached_bound(chain, [0] * (horizon + 1), 0, horizon)
     assert largest == pytest.approx(budget)
     assert episode_cost == pytest.approx(budget * episode_factor(gamma, horizon))
 
