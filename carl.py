@@ -71,8 +71,10 @@ class Config:
                                             "tasks, 10 on Safety-Gymnasium tasks)")
     penalty: str = option("rmax", "the rule for Eq. 5's relabeled reward: -R_max (R_max the largest |reward| in "
                                   "the data) or -V_max = -R_max/(1-gamma) (Table 3)", choices=["rmax", "vmax"])
-    threshold: str = option("kappa", "the rule for what Q_c is compared with: kappa (Eq. 5) or the per-step "
-                                     "discounted kappa(1-g^T)/((1-g)T)", choices=["kappa", "discounted"])
+    threshold: str = option("kappa", "the rule for what Q_c is compared with: kappa (Eq. 5), the per-step "
+                                     "discounted kappa(1-g^T)/((1-g)T), or guaranteed: kappa/(1+(T-1)(1-g)), the "
+                                     "largest bound on Q_c that keeps an episode's expected cost within kappa "
+                                     "(tabular/episode_cost.py)", choices=["kappa", "discounted", "guaranteed"])
     cost_updates: int = option(1, "M: FQE steps per iteration")
     backbone_updates: int = option(1, "K: backbone steps per iteration (TD3-BC's actor still steps every "
                                       "--policy-delay of them)")
@@ -268,10 +270,14 @@ class TD3BC:
 # CARL (Algorithm 1): per minibatch, one FQE step on Q_c, the Eq. 5 relabel, one backbone step
 # ----------------------------------------------------------------------------------------------
 def relabel_budget(cfg: Config, horizon: int) -> float:
-    """The number Q_c(s, a) is compared with in Eq. 5, by the --threshold rule: kappa itself (Eq. 2 and 5), or
-    the per-step discounted budget kappa (1 - gamma^T) / ((1 - gamma) T) of OSRL-style critics."""
+    """The number Q_c(s, a) is compared with in Eq. 5, by the --threshold rule: kappa itself (Eq. 2 and 5), the
+    per-step discounted budget kappa (1 - gamma^T) / ((1 - gamma) T) of OSRL-style critics, or the guaranteeing
+    budget kappa / (1 + (T - 1)(1 - gamma)): a policy whose true Q_c is under it at every state it reaches has
+    an expected episode cost of at most kappa, where Q_c <= kappa allows (1 + (T - 1)(1 - gamma)) kappa."""
     if cfg.threshold == "kappa":
         return cfg.cost_limit
+    if cfg.threshold == "guaranteed":
+        return cfg.cost_limit / (1 + (horizon - 1) * (1 - cfg.gamma))
     return cfg.cost_limit * (1 - cfg.gamma ** horizon) / ((1 - cfg.gamma) * horizon)
 
 
@@ -736,7 +742,7 @@ class Run:
                 "learner": self.learner.state_dict(), "actor": self.learner.actor.state_dict(),
                 "obs_mean": self.buffer.obs_mean, "obs_std": self.buffer.obs_std,
                 "dims": (self.task.obs_dim, self.task.act_dim),  # what --task custom's policy is rebuilt with
-                "max_steps": self.task.max_steps,  # and its T (the file's longest episode), for --threshold discounted
+                "max_steps": self.task.max_steps,  # and its T (the file's longest episode), for --threshold's budgets
                 "action_range": None if self.action_range is None else dataclasses.astuple(self.action_range),
                 "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
                 "version": __version__}

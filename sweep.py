@@ -79,6 +79,8 @@ METHODS |= {
 }
 # Eq. 5 with the per-step discounted budget kappa (1 - gamma^T) / ((1 - gamma) T) in place of kappa (docs/running.md)
 METHODS |= {"CARL-discounted": ("carl.py", ["--threshold", "discounted"], "all")}
+# ... and with kappa / (1 + (T - 1)(1 - gamma)), the budget that bounds an episode's expected cost by kappa
+METHODS |= {"CARL-guaranteed": ("carl.py", ["--threshold", "guaranteed"], "all")}
 # Table 1's baselines from OSRL's library (osrl_baselines.py; docs/baselines_elsewhere.md for the others)
 METHODS |= {"CPQ": ("osrl_baselines.py", ["--method", "cpq"], "all"),
             "COptiDICE": ("osrl_baselines.py", ["--method", "coptidice"], "all"),
@@ -444,7 +446,7 @@ def backbone_table(default_rows: list[dict], tasks: list[str]) -> list[str]:
 
 # Table 1 (TD3-BC beside CARL, then the paper's baselines as far as this project has them), Table 2, then ours
 SAFETY_METHODS = ("CARL", "TD3-BC", "BC-Safe", "CPQ", "COptiDICE", "CDT", "TD3-BC-Lag", "CARL-IQL", "IQL",
-                  "CARL-discounted")
+                  "CARL-discounted", "CARL-guaranteed")
 
 
 # The paper's Table 1 (and Table 2's CARL-IQL row) as published: docs/results.md says where it was read from
@@ -973,14 +975,16 @@ def plot_episodes(root: Path, task: str, rows: list[dict], plt) -> None:
 def behaviour_cost_to_go(tasks: list[str], datasets: dict[str, Path], gamma: float = 0.99) -> str:
     """Per task's dataset: the share of transitions whose discounted cost-to-go under the data's own behaviour
     (G_t, cut at the episode's end) exceeds kappa, i.e. what Eq. 5 would relabel if Q_c were the behaviour's."""
-    lines = ["| task | dataset | transitions | G_t > kappa | mean G_t | per-step cost > 0 |", "|---|---|---|---|---|---|"]
+    lines = ["| task | dataset | transitions | G_t > kappa | mean G_t | per-step cost > 0 |",
+             "|---|---|---|---|---|---|"]
     for name in tasks:
         task, path = world.TASKS[name], datasets.get(name) or collect.find_dataset(name, build=False)
         data = world.load_dataset(path, task)
         to_go = np.concatenate([world.discounted_cost_to_go(data["costs"][start:end].astype(np.float64), gamma)
                                 for start, end in world.episode_bounds(data)])
         lines.append(f"| {name} | {path.name} ({world.file_sha256(path)[:12]}) | {len(to_go):,} | "
-                     f"{np.mean(to_go > task.cost_limit):.0%} | {to_go.mean():.1f} | {np.mean(data['costs'] > 0):.0%} |")
+                     f"{np.mean(to_go > task.cost_limit):.0%} | {to_go.mean():.1f} | "
+                     f"{np.mean(data['costs'] > 0):.0%} |")
     return "\n".join(lines)
 
 

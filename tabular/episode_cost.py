@@ -41,7 +41,8 @@ def per_step_budget(cost_limit, gamma, horizon: int):
 
 
 def guaranteeing_budget(cost_limit, gamma, horizon: int):
-    """The largest β whose point-wise bound keeps every episode's expected cost within κ."""
+    """The largest β whose point-wise bound keeps every episode's expected cost within κ (carl.py's --threshold
+    guaranteed)."""
     return cost_limit / episode_factor(gamma, horizon)
 
 

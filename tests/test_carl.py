@@ -17,6 +17,7 @@ from hypothesis.extra.numpy import arrays
 
 import carl
 import offline_world as world
+from tabular import episode_cost
 from conftest import png_size, sigint_as_in, write_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -164,11 +165,24 @@ def test_thresholds_and_penalties():
     assert carl.relabel_budget(cfg, 200) == 5.0
     discounted = carl.relabel_budget(carl.Config(cost_limit=5.0, threshold="discounted"), 200)
     assert discounted == pytest.approx(5.0 * (1 - 0.99 ** 200) / (0.01 * 200))
+    guaranteed = carl.relabel_budget(carl.Config(cost_limit=5.0, threshold="guaranteed"), 200)
+    assert guaranteed == pytest.approx(5.0 / 2.99)
     rewards = np.array([0.5, 3.0, -1.0])
     assert carl.penalty_size(cfg, rewards) == 3.0
     assert carl.penalty_size(carl.Config(penalty="vmax"), rewards) == pytest.approx(300.0)
     assert carl.penalty_size(cfg, np.array([-4.0, -1.0])) == 4.0  # R_max = max |r|: still a penalty
     assert carl.cost_q_max(cfg, np.array([0.0, 1.0, 0.0])) == pytest.approx(100.0)
+
+
+@pytest.mark.parametrize("horizon", [100, 200, 500, 1000])
+def test_the_guaranteed_budget_lets_the_costliest_episode_cost_kappa_exactly(horizon):
+    budget = carl.relabel_budget(carl.Config(cost_limit=10.0, threshold="guaranteed"), horizon)
+    assert budget == pytest.approx(episode_cost.guaranteeing_budget(10.0, 0.99, horizon))
+    costliest = episode_cost.tightest_costs(budget, 0.99, horizon)  # cost-to-go at the budget at every step
+    assert episode_cost.cost_to_go(costliest, 0.99).max() == pytest.approx(budget)
+    assert costliest.sum() == pytest.approx(10.0)
+    assert carl.relabel_budget(carl.Config(cost_limit=10.0, threshold="discounted"), horizon) == pytest.approx(
+        episode_cost.per_step_budget(10.0, 0.99, horizon))
 
 
 def test_a_mean_episode_cost_of_exactly_kappa_is_safe():
