@@ -281,7 +281,8 @@ def profile_update(method: str = "CARL", batch: int = 512, updates: int = 50) ->
         wall_ms = (time.perf_counter() - start) / updates * 1000
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events)
-    matmul = sum(e.self_cpu_time_total for e in events if e.key in ("aten::baddbmm", "aten::bmm", "aten::addmm", "aten::mm"))
+    matmul_ops = ("aten::baddbmm", "aten::bmm", "aten::addmm", "aten::mm")
+    matmul = sum(e.self_cpu_time_total for e in events if e.key in matmul_ops)
     return (f"{method} at batch {batch}, {updates} updates, {torch.get_num_threads()} threads\n" +
             events.table(sort_by="self_cpu_time_total", row_limit=12) +
             f"\nmatmul share of the update's time: {100 * matmul / total:.0f}% "

@@ -7,8 +7,8 @@ iteration, cycle detection, CLI), incremental (the small-step M = K = 1 iteratio
 sizes, its convergence certificate and limit-cycle detection, CLI), episode_cost (what Eq. 2's
 point-wise bound allows an episode of T steps to cost, CLI), search (hypothesis searches
 for minimal counterexamples, CLI), strategies (hypothesis strategies, for tests and search only),
-cli (shared command-line plumbing). Only search and strategies import hypothesis. Names follow carl.py: cost_limit (κ), cost_updates
-(M), policy_updates (K). See tabular/README.md for the results.
+cli (shared command-line plumbing). Only search and strategies import hypothesis. Names follow
+carl.py: cost_limit (κ), cost_updates (M), policy_updates (K). See tabular/README.md for the results.
 """
 import os
 

@@ -666,7 +666,8 @@ def _phase_plot(axis) -> None:
         axis.plot(probability, q_cost, marker=".", markersize=3, linewidth=0.7, label=steps.name)
     axis.axhline(cmdp.cost_limit, color="k", linestyle=":", label="cost_limit (relabel threshold)")
     axis.set(xlabel="pi(a1 | s0)", ylabel="Q_c(s0, a1)", xlim=(-0.03, 1.03),
-             title="phase plot, iterations 2000-3000:\none state, a0 (r 0, c 0), a1 (r 1, c 1), gamma 1/2, cost_limit 3/2")
+             title="phase plot, iterations 2000-3000:\n"
+                   "one state, a0 (r 0, c 0), a1 (r 1, c 1), gamma 1/2, cost_limit 3/2")
     axis.legend(fontsize=7)
 
 

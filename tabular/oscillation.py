@@ -165,8 +165,8 @@ def _repeated_state(q_history: np.ndarray, earlier: list, t: int, exact: bool):
 
 def empty_variant_counts() -> dict:
     keys = ("cmdps", "fixed", "fixed_safe", "fixed_unsafe", "cycle", "cycle_with_safe_policy",
-            "undecided", "safe_policy_exists", "fixed_unsafe_though_safe_policy_exists", "problem2_solvable", "fixed_safe_problem2_solvable",
-            "fixed_safe_optimal", "fixed_safe_suboptimal")
+            "undecided", "safe_policy_exists", "fixed_unsafe_though_safe_policy_exists", "problem2_solvable",
+            "fixed_safe_problem2_solvable", "fixed_safe_optimal", "fixed_safe_suboptimal")
     counts = dict.fromkeys(keys, 0)
     counts.update(cycle_periods={}, iterations_total=0, max_relative_gap=0.0, sum_relative_gap=0.0)
     return counts
@@ -256,7 +256,8 @@ def plot(counts: dict):
     parts = [("fixed, safe, (2)-optimal", lambda n: n["fixed_safe_optimal"]),
              ("fixed, safe, not (2)-optimal or (2) unsolvable", lambda n: n["fixed_safe"] - n["fixed_safe_optimal"]),
              ("fixed, unsafe, a safe policy exists", lambda n: n["fixed_unsafe_though_safe_policy_exists"]),
-             ("fixed, unsafe, no safe policy", lambda n: n["fixed_unsafe"] - n["fixed_unsafe_though_safe_policy_exists"]),
+             ("fixed, unsafe, no safe policy",
+              lambda n: n["fixed_unsafe"] - n["fixed_unsafe_though_safe_policy_exists"]),
              ("cycle", lambda n: n["cycle"]), ("undecided", lambda n: n["undecided"])]
     names = list(counts)
     figure, axis = plt.subplots(figsize=(9, 0.45 * len(names) + 1.5))

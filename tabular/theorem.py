@@ -173,7 +173,8 @@ def format_counterexample(cmdp: CMDP, penalty: str, tol: float = TOL, max_rows: 
     check = check_theorem(cmdp, penalty, tol, table)
     solves2, solves3 = problem2_solutions(table, tol), problem3_solutions(table, penalty, tol)
     lines = describe_cmdp(cmdp)
-    lines.append(f"penalty {penalty} = {_fmt(penalty_size(cmdp, penalty))}; condition P holds: {check.penalty_condition}")
+    lines.append(f"penalty {penalty} = {_fmt(penalty_size(cmdp, penalty))}; "
+                 f"condition P holds: {check.penalty_condition}")
     lines.append("policy   safe  V_r            V_c            V_relabeled    solves(2) solves(3)")
     for i in range(min(len(table.policies), max_rows)):
         lines.append(f"{str(table.policies[i].tolist()):8} {str(bool(table.safe[i])):5} "
@@ -213,7 +214,8 @@ def add_check(counts: dict, check: TheoremCheck, cmdp: CMDP, penalty: str, table
         counts["backward_failures_strict"] += backward_failure_is_strict(cmdp, penalty, table=table)
     counts["penalty_condition"] += under_P
     counts["backward_failures_under_P"] += under_P and not check.backward_holds
-    counts["forward_failures_under_P_with_3_solvable"] += under_P and check.problem3_solvable and not check.forward_holds
+    counts["forward_failures_under_P_with_3_solvable"] += (under_P and check.problem3_solvable
+                                                           and not check.forward_holds)
     counts["optimum2_not_maximal_under_P"] += under_P and not check.optimum2_maximal_in_3
     counts["unsafe_solution3_under_P_with_safe_policy"] += (
         under_P and check.safe_policy_exists and not check.solutions3_safe)
@@ -254,7 +256,8 @@ def summary_lines(counts: dict) -> list[str]:
         forward = f"{n['forward_failures']} [{n['forward_failures_3_unsolvable']}]"
         backward = f"{n['backward_failures']} [{n['backward_failures_zero_reward']}, {n['backward_failures_strict']}]"
         lines.append(f"{case:13} {n['cmdps']:6} {n['safe_policy_exists']:7} {n['problem2_solvable']:7} "
-                     f"{n['problem3_solvable']:7} | {forward:27} | {backward:28} | {n['penalty_condition']:7} | {corrected}")
+                     f"{n['problem3_solvable']:7} | {forward:27} | {backward:28} | {n['penalty_condition']:7} | "
+                     f"{corrected}")
     return lines
 
 

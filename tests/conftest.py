@@ -27,7 +27,8 @@ def empty_dataset_directories(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("DSRL_DATASET_DIR", str(root / "dsrl"))
 
 
-def write_dataset(path: Path, n: int = 600, seed: int = 0, task: world.Task = world.TASKS["CarRun"], **override) -> Path:
+def write_dataset(path: Path, n: int = 600, seed: int = 0, task: world.Task = world.TASKS["CarRun"],
+                  **override) -> Path:
     """A tiny random file in DSRL's layout; `override` replaces or (with None) deletes keys."""
     rng = np.random.default_rng(seed)
     data = {

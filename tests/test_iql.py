@@ -248,7 +248,8 @@ def test_plain_iql_and_carl_options_run(dataset, tmp_path, capsys):
 def test_baselines_refuse_another_backbone_and_carls_own_options(method, option, dataset, tmp_path, capsys):
     with pytest.raises(SystemExit) as stop:
         baselines.main(["--method", method, *option, "--dataset", str(dataset), "--out", str(tmp_path / "r")])
-    assert stop.value.code == 2 and f"{option[0]} is carl.py's; bc-safe, lagrangian do not read it" in capsys.readouterr().err
+    message = f"{option[0]} is carl.py's; bc-safe, lagrangian do not read it"
+    assert stop.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
 
 
