@@ -185,6 +185,14 @@ def test_the_guaranteed_budget_lets_the_costliest_episode_cost_kappa_exactly(hor
         episode_cost.per_step_budget(10.0, 0.99, horizon))
 
 
+def test_the_guaranteed_budget_is_what_a_run_relabels_against(dataset, tmp_path, capsys):
+    out = tmp_path / "guaranteed"
+    carl.main(["--dataset", str(dataset), "--threshold", "guaranteed", "--steps", "20", "--eval-every", "1000",
+               *SMALL, "--out", str(out)])
+    assert "Q_c budget 1.672," in capsys.readouterr().err  # kappa 5 / (1 + 199 (1 - 0.99)) at CarRun's T = 200
+    assert json.loads((out / "config.json").read_text())["threshold"] == "guaranteed"
+
+
 def test_a_mean_episode_cost_of_exactly_kappa_is_safe():
     # these 20 episode costs average exactly 5.0, but the mean of c / kappa is 1.0000000000000002
     costs = np.array([3, 9, 8, 0, 4, 10, 6, 0, 9, 8, 10, 2, 1, 10, 0, 6, 0, 3, 5, 6], dtype=float)
