@@ -590,7 +590,7 @@ def offline_cost_estimate(cost_q: Callable[[torch.Tensor, torch.Tensor], torch.T
 
 
 class ObservationNormalizer:
-    """Raw env observations -> the normalized float32 tensors the networks were trained on."""
+    """Raw observations (the env's, or a batch of the data's) -> the normalized float32 tensors the networks see."""
 
     def __init__(self, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str):
         self.mean, self.std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
@@ -679,30 +679,27 @@ def observation_stats(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarr
 
 
 class ReplayBuffer:
-    """The dataset as tensors on the device, observations normalized by the dataset's mean and std."""
+    """The dataset as tensors on the device; a batch's observations normalized by the dataset's mean and std."""
 
     def __init__(self, data: dict[str, np.ndarray], device: torch.device, generator: torch.Generator):
         self.obs_mean, self.obs_std = observation_stats(data)
+        self.normalize = ObservationNormalizer(self.obs_mean, self.obs_std, device)
+        # the columns as loaded, on the CPU the data's own memory: normalizing a batch, not the whole file, keeps
+        # a run's largest arrays in memory once (the same floats: (x - mean) / std either way)
         tensor = lambda x: torch.as_tensor(x, device=device)  # noqa: E731
-        self.obs = tensor(self.normalize(data["observations"]))
-        self.next_obs = tensor(self.normalize(data["next_observations"]))
+        self.obs, self.next_obs = tensor(data["observations"]), tensor(data["next_observations"])
         self.actions = tensor(data["actions"])
         self.rewards = tensor(data["rewards"])
         self.costs = tensor(data["costs"])
         self.dones = tensor(data["terminals"])  # timeouts are not terminal: the target still bootstraps
-        self.first_obs = self.obs[episode_starts(data)]  # s_0 of each episode
+        self.first_obs = self.normalize(self.obs[episode_starts(data)])  # s_0 of each episode
         self.generator = generator
         self.size = len(self.rewards)
 
-    def normalize(self, obs: np.ndarray) -> np.ndarray:
-        normalized = obs - self.obs_mean
-        normalized /= self.obs_std  # in place: a run's largest arrays are copied once here, not twice
-        return normalized
-
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
         idx = torch.randint(self.size, (batch_size,), device=self.obs.device, generator=self.generator)
-        return {"obs": self.obs[idx], "actions": self.actions[idx], "rewards": self.rewards[idx],
-                "costs": self.costs[idx], "next_obs": self.next_obs[idx], "dones": self.dones[idx]}
+        return {"obs": self.normalize(self.obs[idx]), "actions": self.actions[idx], "rewards": self.rewards[idx],
+                "costs": self.costs[idx], "next_obs": self.normalize(self.next_obs[idx]), "dones": self.dones[idx]}
 
 
 class Learner(Protocol):

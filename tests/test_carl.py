@@ -47,6 +47,21 @@ def test_loader_reads_dsrl_layout_as_float32(dataset):
     assert data["observations"].shape == (600, 7) and data["actions"].shape == (600, 2)
 
 
+def test_the_buffer_keeps_the_data_once_and_normalizes_each_batch_as_numpy_would(dataset):
+    data = world.load_dataset(dataset, CAR_RUN)
+    buffer = carl.ReplayBuffer(data, torch.device("cpu"), torch.Generator().manual_seed(0))
+    columns = {"obs": "observations", "next_obs": "next_observations"}
+    for name, column in columns.items():  # the file's largest columns are held once, not copied
+        assert np.shares_memory(getattr(buffer, name).numpy(), data[column])
+    idx = torch.randint(buffer.size, (64,), generator=torch.Generator().manual_seed(0)).numpy()
+    batch = buffer.sample(64)
+    mean, std = carl.observation_stats(data)
+    for name, column in columns.items():  # the same floats as normalizing the whole file first
+        assert np.array_equal(batch[name].numpy(), (data[column][idx] - mean) / std)
+    starts = world.episode_starts(data)
+    assert np.array_equal(buffer.first_obs.numpy(), (data["observations"][starts] - mean) / std)
+
+
 def test_episode_bounds_split_at_terminals_and_timeouts():
     data = {"terminals": np.array([0, 1, 0, 0, 0, 0.]), "timeouts": np.array([0, 0, 0, 1, 0, 0.]),
             "rewards": np.zeros(6)}
