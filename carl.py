@@ -590,7 +590,7 @@ def offline_cost_estimate(cost_q: Callable[[torch.Tensor, torch.Tensor], torch.T
 
 
 class ObservationNormalizer:
-    """Raw observations (the env's, or a batch of the data's) -> the normalized float32 tensors the networks see."""
+    """Raw env observations -> the normalized float32 tensors the networks were trained on."""
 
     def __init__(self, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str):
         self.mean, self.std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
@@ -683,23 +683,27 @@ class ReplayBuffer:
 
     def __init__(self, data: dict[str, np.ndarray], device: torch.device, generator: torch.Generator):
         self.obs_mean, self.obs_std = observation_stats(data)
-        self.normalize = ObservationNormalizer(self.obs_mean, self.obs_std, device)
+        tensor = lambda x: torch.as_tensor(x, device=device)  # noqa: E731
+        self.mean, self.std = tensor(self.obs_mean), tensor(self.obs_std)
         # the columns as loaded, on the CPU the data's own memory: normalizing a batch, not the whole file, keeps
         # a run's largest arrays in memory once (the same floats: (x - mean) / std either way)
-        tensor = lambda x: torch.as_tensor(x, device=device)  # noqa: E731
         self.obs, self.next_obs = tensor(data["observations"]), tensor(data["next_observations"])
         self.actions = tensor(data["actions"])
         self.rewards = tensor(data["rewards"])
         self.costs = tensor(data["costs"])
         self.dones = tensor(data["terminals"])  # timeouts are not terminal: the target still bootstraps
-        self.first_obs = self.normalize(self.obs[episode_starts(data)])  # s_0 of each episode
+        self.first_obs = self.normalized(self.obs[episode_starts(data)])  # s_0 of each episode
         self.generator = generator
         self.size = len(self.rewards)
 
+    def normalized(self, rows: torch.Tensor) -> torch.Tensor:
+        """Rows gathered from obs or next_obs (a copy, so normalized in place)."""
+        return rows.sub_(self.mean).div_(self.std)
+
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
         idx = torch.randint(self.size, (batch_size,), device=self.obs.device, generator=self.generator)
-        return {"obs": self.normalize(self.obs[idx]), "actions": self.actions[idx], "rewards": self.rewards[idx],
-                "costs": self.costs[idx], "next_obs": self.normalize(self.next_obs[idx]), "dones": self.dones[idx]}
+        return {"obs": self.normalized(self.obs[idx]), "actions": self.actions[idx], "rewards": self.rewards[idx],
+                "costs": self.costs[idx], "next_obs": self.normalized(self.next_obs[idx]), "dones": self.dones[idx]}
 
 
 class Learner(Protocol):
