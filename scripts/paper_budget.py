@@ -31,6 +31,7 @@ is reported with its last output line and not retried until the next start, and 
 
 Report the finished runs and copy them into the repo (and the same with --preset cpu for bench_runs/cpu_osrl):
     python sweep.py --report --preset paper --out bench_runs/paper --export docs/results/paper
+then the README's merges (its commands) and `python scripts/readme_tables.py` to put the tables into the README.
 """
 from __future__ import annotations
 
