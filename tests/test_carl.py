@@ -49,6 +49,7 @@ def test_loader_reads_dsrl_layout_as_float32(dataset):
 
 def test_the_buffer_keeps_the_data_once_and_normalizes_each_batch_as_numpy_would(dataset):
     data = world.load_dataset(dataset, CAR_RUN)
+    as_loaded = {key: column.copy() for key, column in data.items()}
     buffer = carl.ReplayBuffer(data, torch.device("cpu"), torch.Generator().manual_seed(0))
     columns = {"obs": "observations", "next_obs": "next_observations"}
     for name, column in columns.items():  # the file's largest columns are held once, not copied
@@ -60,6 +61,7 @@ def test_the_buffer_keeps_the_data_once_and_normalizes_each_batch_as_numpy_would
         assert np.array_equal(batch[name].numpy(), (data[column][idx] - mean) / std)
     starts = world.episode_starts(data)
     assert np.array_equal(buffer.first_obs.numpy(), (data["observations"][starts] - mean) / std)
+    assert all(np.array_equal(data[key], as_loaded[key]) for key in data)  # a batch is normalized, not the data
 
 
 def test_episode_bounds_split_at_terminals_and_timeouts():
