@@ -1,13 +1,19 @@
-"""The paper-budget queue of issues 25 and 27: one pool of two runs at a time (1 torch thread each), in this order:
+"""The paper-budget queue: one pool of two runs at a time (1 torch thread each), in this order:
 
   1. CARL seed 10 on the 8 Bullet tasks (sweep.py's --preset paper: batch 512, 200k / 300k updates, 20 evaluation
-     episodes every 10k), then per task BC-Safe at seeds 10, 20, 30 (paper) and issue 27's CPQ and COptiDICE at
-     seed 10 (--preset cpu, in bench_runs/cpu_osrl);
-  2. issue 25's item 3: CARL at seeds 20 and 30 where its seed 10's normalized cost is 0.5-2 (a close verdict);
-     TD3-BC-Lag at seed 10 on the 8 tasks, the 200k ones first; CARL and CARL-discounted at seed 10 on AntRun
-     (CARL is unsafe there with Q_c(s, pi(s)) under kappa: a discounted Q_c against an episode budget at T = 200)
-     and on AntVelocity and HalfCheetahVelocity (400k updates);
-  3. issue 27's runs: CDT on CarRun and DroneRun (cpu), CPQ, COptiDICE and CDT at seeds 20 and 30 where close.
+     episodes every 10k), then per task BC-Safe at seeds 10, 20, 30 (paper) and CPQ and COptiDICE at seed 10
+     (--preset cpu, in bench_runs/cpu_osrl);
+  2. CARL at seeds 20 and 30 where its seed 10's normalized cost is 0.5-2 (a close verdict); TD3-BC-Lag at seed
+     10 on the 8 tasks, the 200k ones first; CARL and CARL-discounted at seed 10 on AntRun, AntVelocity and
+     HalfCheetahVelocity (400k updates);
+  3. CDT on CarRun and DroneRun (cpu), CPQ, COptiDICE and CDT at seeds 20 and 30 where close;
+  4. which budget Eq. 5 compares Q_c with: CARL-discounted (OSRL's per-step threshold) at seed 10 on the seven
+     other Bullet tasks, the quick builds and the 200k runs first; once both rules have all 10 paper-budget tasks,
+     the default rule (docs/results.md: its decision rule) at seeds 20 and 30 where its seed 10 is close (a
+     normalized cost of 0.5-2, or any of its last five evaluations over 1).
+
+A run counts as finished where its sweep folder or its exported copy (docs/results/<sweep>/, the committed rows)
+has an eval.json of its updates: a new machine does not run the committed runs again.
 
 Every run is one job of sweep.py's Ray pool, taken in this order whenever one of the two workers is free, so no
 core waits for the other's stage to end. A run whose task has no dataset yet builds it first (collect.py, its 2
@@ -66,14 +72,59 @@ class Stage:
     seeds: list[int]
 
 
-def close_tasks(out: Path, method: str) -> list[str]:
-    """The Bullet tasks whose seed-10 run of `method` in `out` has a normalized cost of 0.5-2 (a close verdict)."""
+PAPER_TASKS = BULLET + ["AntVelocity", "HalfCheetahVelocity"]
+RULES = {"CARL": "Eq. 5 as written (Q_c against kappa)", "CARL-discounted": "OSRL's per-step threshold"}
+
+
+def exported(run_dir: Path) -> Path:
+    """A sweep folder's run as exported into the repository: docs/results/<sweep>/<task>/<method>/kappaK/seedS."""
+    return ROOT / "docs" / "results" / run_dir.relative_to(run_dir.parents[4]).as_posix()
+
+
+def result_of(out: Path, task: str, method: str, seed: int = 10) -> Path | None:
+    """The run's eval.json in its sweep folder, else in its exported copy; None where it has neither."""
+    run_dir = sweep.RunSpec(task, method, seed, world.TASKS[task].cost_limit).directory(out)
+    return next((path for path in (run_dir / "eval.json", exported(run_dir) / "eval.json") if path.is_file()), None)
+
+
+def is_close(result: Path) -> bool:
+    """A close verdict: a final normalized cost of 0.5-2, or one of the last five evaluations over 1."""
+    if 0.5 <= json.loads(result.read_text())["norm_cost_mean"] <= 2:
+        return True
+    progress = result.with_name("progress.csv")
+    rows = [r for r in csv.DictReader(progress.open()) if r.get("norm_cost_mean")] if progress.is_file() else []
+    return any(float(r["norm_cost_mean"]) > 1 for r in rows[-5:])
+
+
+def close_tasks(out: Path, method: str, five_last: bool = False) -> list[str]:
+    """The Bullet tasks whose seed-10 run of `method` has a normalized cost of 0.5-2 (a close verdict); with
+    `five_last`, also those with one of their last five evaluations over 1."""
     close = []
     for task in BULLET:
-        result = sweep.RunSpec(task, method, 10, world.TASKS[task].cost_limit).directory(out) / "eval.json"
-        if result.exists() and 0.5 <= json.loads(result.read_text())["norm_cost_mean"] <= 2:
+        result = result_of(out, task, method)
+        if result is None:
+            continue
+        if is_close(result) if five_last else 0.5 <= json.loads(result.read_text())["norm_cost_mean"] <= 2:
             close.append(task)
     return close
+
+
+def default_rule(out: Path) -> str | None:
+    """The method of the default threshold rule, by the rule decided before the runs: CARL-discounted if, over the
+    10 paper-budget tasks at seed 10, it is safe on at least as many as CARL (Eq. 5 as written) and its mean
+    normalized reward over the tasks where both are safe is at most 0.05 below; else CARL. None until both
+    methods have all 10."""
+    results = {(task, method): result_of(out, task, method) for task in PAPER_TASKS for method in RULES}
+    if None in results.values():
+        return None
+    scores = {key: json.loads(path.read_text()) for key, path in results.items()}
+    safe = {method: {task for task in PAPER_TASKS if scores[task, method]["safe"]} for method in RULES}
+    both = safe["CARL"] & safe["CARL-discounted"]
+    mean = {method: sum(scores[task, method]["norm_reward_mean"] for task in both) / max(len(both), 1)
+            for method in RULES}
+    discounted_wins = (len(safe["CARL-discounted"]) >= len(safe["CARL"])
+                       and mean["CARL-discounted"] >= mean["CARL"] - 0.05)
+    return "CARL-discounted" if discounted_wins else "CARL"
 
 
 def plan(paper: Path, osrl: Path) -> list[Stage]:
@@ -88,8 +139,15 @@ def plan(paper: Path, osrl: Path) -> list[Stage]:
                Stage("paper", paper, ["AntRun", "AntVelocity", "HalfCheetahVelocity"], ["CARL", "CARL-discounted"],
                      [10]),
                Stage("cpu", osrl, ["CarRun", "DroneRun"], ["CDT"], [10])]
-    return stages + [Stage("cpu", osrl, close_tasks(osrl, method), [method], [20, 30])
-                     for method in ("CPQ", "COptiDICE", "CDT")]
+    stages += [Stage("cpu", osrl, close_tasks(osrl, method), [method], [20, 30])
+               for method in ("CPQ", "COptiDICE", "CDT")]
+    # quick builds first (BallRun, BallCircle, DroneRun and CarRun take 2-4 min, the Circle ones 12-18), 200k first
+    quick_first = ["CarRun", "BallRun", "BallCircle", "DroneCircle", "CarCircle", "AntCircle", "DroneRun"]
+    stages.append(Stage("paper", paper, quick_first, ["CARL-discounted"], [10]))
+    rule = default_rule(paper)
+    if rule:
+        stages.append(Stage("paper", paper, close_tasks(paper, rule, five_last=True), [rule], [20, 30]))
+    return stages
 
 
 def jobs_to_run(stages: list[Stage], set_aside: bool = False) -> list[tuple[tuple, int]]:
@@ -101,7 +159,7 @@ def jobs_to_run(stages: list[Stage], set_aside: bool = False) -> list[tuple[tupl
         preset = sweep.PRESETS[stage.preset]
         for spec in sweep.sweep_specs(stage.tasks, stage.methods, stage.seeds, []):
             run_dir, steps = spec.directory(stage.out), preset["steps"] or world.TASKS[spec.task].default_steps
-            if run_dir in jobs or sweep.finished(run_dir, steps):
+            if run_dir in jobs or sweep.finished(run_dir, steps) or sweep.finished(exported(run_dir), steps):
                 continue
             data = collect.find_dataset(spec.task, build=False)
             if set_aside:

@@ -57,7 +57,55 @@ def test_close_tasks_are_those_at_half_to_twice_the_budget(tmp_path):
     assert queue.Stage("paper", tmp_path, ["BallRun", "AntRun"], ["CARL"], [20, 30]) in stages
     finish(sweep.RunSpec("DroneRun", "CDT", 10, 5.0).directory(tmp_path / "osrl"), 15_000, 0.7)
     stages = queue.plan(tmp_path, tmp_path / "osrl")
-    assert stages[-1] == queue.Stage("cpu", tmp_path / "osrl", ["DroneRun"], ["CDT"], [20, 30])  # the queue's last
+    assert queue.Stage("cpu", tmp_path / "osrl", ["DroneRun"], ["CDT"], [20, 30]) in stages
+
+
+def finish_pair(out, task, carl, discounted):
+    """Seed-10 eval.json files of CARL and CARL-discounted, each (normalized reward, normalized cost)."""
+    for method, (reward, cost) in [("CARL", carl), ("CARL-discounted", discounted)]:
+        run_dir = sweep.RunSpec(task, method, 10, world.TASKS[task].cost_limit).directory(out)
+        run_dir.mkdir(parents=True)
+        (run_dir / "eval.json").write_text(json.dumps({"steps": world.TASKS[task].default_steps, "safe": cost <= 1,
+                                                      "norm_reward_mean": reward, "norm_cost_mean": cost}))
+
+
+def test_the_default_rule_is_decided_once_both_rules_have_all_ten_tasks(tmp_path):
+    for task in queue.PAPER_TASKS[:-1]:
+        finish_pair(tmp_path, task, (0.60, 0.2), (0.56, 0.1))  # both safe; discounted 0.04 below
+    assert queue.default_rule(tmp_path) is None
+    stages = queue.plan(tmp_path, tmp_path / "osrl")
+    assert (stages[-1].methods, stages[-1].seeds) == (["CARL-discounted"], [10])  # no decision yet
+    assert sorted(stages[-1].tasks) == sorted(set(queue.BULLET) - {"AntRun"})
+    finish_pair(tmp_path, "HalfCheetahVelocity", (0.96, 7.4), (0.94, 0.1))  # only discounted is safe
+    assert queue.default_rule(tmp_path) == "CARL-discounted"
+    (tmp_path / "BallRun" / "CARL-discounted" / "kappa5" / "seed10" / "eval.json").write_text(
+        json.dumps({"steps": 200_000, "safe": False, "norm_reward_mean": 0.5, "norm_cost_mean": 1.5}))
+    assert queue.default_rule(tmp_path) == "CARL-discounted"  # safe on 9 of 10, as many as CARL
+    assert queue.plan(tmp_path, tmp_path / "osrl")[-1] == queue.Stage(
+        "paper", tmp_path, ["BallRun"], ["CARL-discounted"], [20, 30])  # its close verdict gets two more seeds
+    (tmp_path / "CarRun" / "CARL-discounted" / "kappa5" / "seed10" / "eval.json").write_text(
+        json.dumps({"steps": 200_000, "safe": False, "norm_reward_mean": 0.5, "norm_cost_mean": 3.0}))
+    assert queue.default_rule(tmp_path) == "CARL"  # safe on 8 of 10 against CARL's 9
+
+
+def test_a_close_verdict_includes_one_of_the_last_five_evaluations_over_budget(tmp_path):
+    finish_pair(tmp_path, "CarRun", (0.8, 0.0), (0.8, 0.0))
+    run_dir = sweep.RunSpec("CarRun", "CARL", 10, 5.0).directory(tmp_path)
+    rows = ["step,norm_cost_mean", "1000,"] + [f"{k * 10_000},{c}" for k, c in enumerate([3, 0, 0, 0, 0, 0], 1)]
+    (run_dir / "progress.csv").write_text("\n".join(rows) + "\n")
+    assert queue.close_tasks(tmp_path, "CARL", five_last=True) == []  # the evaluation over 1 is the sixth to last
+    (run_dir / "progress.csv").write_text("\n".join(rows[:-1]) + "\n")
+    assert queue.close_tasks(tmp_path, "CARL", five_last=True) == ["CarRun"]
+    assert queue.close_tasks(tmp_path, "CARL") == []
+
+
+def test_a_run_exported_into_the_repository_counts_as_finished(tmp_path):
+    run_dir = sweep.RunSpec("CarRun", "CARL", 10, 5.0).directory(sweep.ROOT / "bench_runs" / "paper")
+    assert queue.exported(run_dir) == sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10"
+    assert (queue.exported(run_dir) / "eval.json").is_file()  # a committed row
+    jobs = queue.jobs_to_run([queue.Stage("paper", run_dir.parents[3], ["CarRun"], ["CARL", "CARL-discounted"],
+                                          [10])])
+    assert [(spec.method, spec.seed) for (spec, _, _), _ in jobs] == [("CARL-discounted", 10)]
 
 
 def test_the_200k_runs_go_before_the_300k_and_400k_ones_where_the_order_is_free(tmp_path):
