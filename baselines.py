@@ -9,6 +9,7 @@ Resume a baseline run with `python baselines.py --resume DIR`.
 """
 from __future__ import annotations
 
+import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code paths before they load
 import torch
 import torch.nn.functional as F
 

@@ -13,6 +13,7 @@ machines differ (docs/throughput.md). Sweeps and their reports are sweep.py's.
 """
 from __future__ import annotations
 
+import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code paths before they load
 import argparse
 import copy
 import os

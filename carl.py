@@ -19,6 +19,7 @@ Table 5), the settings its Appendix C (here Table 7).
 """
 from __future__ import annotations
 
+import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code paths before they load
 import argparse
 import copy
 import dataclasses
@@ -1089,6 +1090,8 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
          description: str | None = None, unused: tuple[str, ...] = ()) -> None:
     """The command line. baselines.py calls it with its own learners (then --method picks one)."""
     args = parse_args(argv, learners, *([description] if description else []), unused=unused)
+    if note := reproducible.warning():
+        print(f"note: {note}", file=sys.stderr)
     if args.eval_only:
         try:
             return eval_only(args)
@@ -1135,7 +1138,8 @@ def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LE
         run = build_run(cfg, data, learners)
     except ValueError as err:
         fail(str(err))
-    write_json(dataclasses.asdict(cfg) | {"dataset_sha256": sha256}, out / "config.json")
+    write_json(dataclasses.asdict(cfg) | {"dataset_sha256": sha256, "machine": reproducible.describe()},
+               out / "config.json")
     if state is not None:
         run.restore(state)
     print(f"{cfg.task}: {run.buffer.size} transitions from {path}; kappa {cfg.cost_limit}, {cfg.learner}: "

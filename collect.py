@@ -22,6 +22,7 @@ when the same command runs again.
 """
 from __future__ import annotations
 
+import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code paths before they load
 import argparse
 import json
 import multiprocessing as mp
@@ -523,7 +524,7 @@ def build_summary(task: world.Task, cfg: CollectConfig, collected: list[Episode]
             "cost_limit_sweeps": [list(learner_limits(cfg, task, i)) for i in range(len(cfg.limit_start))],
             "dataset": episode_stats(kept), "collected": episode_stats(collected),
             "dsrl_reward_max": task.return_max, "reward_max_vs_dsrl": best / task.return_max,
-            "version": world.__version__}
+            "version": world.__version__, "machine": reproducible.describe()}
 
 
 def plot_episodes(path: Path, task: world.Task, collected: list[Episode], kept_mask: np.ndarray) -> None:
@@ -721,6 +722,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> None:
     args = parse_args(argv)
     signal.signal(signal.SIGTERM, world.raise_terminated)  # SLURM, Ray, docker stop: stop as on Ctrl-C
+    if note := reproducible.warning():
+        print(f"collect.py: note: {note}", file=sys.stderr)
     try:
         path = build_dataset(args.task, out=Path(args.out) if args.out else None, seed=args.seed,
                              env_steps=args.env_steps, workers=args.workers, episodes=args.episodes,

@@ -29,6 +29,7 @@ Resume a run with `python osrl_baselines.py --resume DIR`.
 """
 from __future__ import annotations
 
+import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code paths before they load
 import contextlib
 import importlib
 import importlib.util

@@ -19,6 +19,7 @@ update's speed is bench.py's. The paper's appendix tables are cited by the numbe
 """
 from __future__ import annotations
 
+import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code paths before they load
 import argparse
 import csv
 import json

@@ -1,4 +1,6 @@
 """Shared test settings: hypothesis runs derandomized with bounded examples so CI is repeatable."""
+import reproducible  # noqa: F401  first, as in every script: the CPU pins before numpy and torch load
+
 import os
 import signal
 from pathlib import Path
