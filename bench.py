@@ -7,6 +7,7 @@ method's speed and a run's memory.
     python bench.py --eval-speed --tasks PointGoal2        # evaluation's share of a run, 1 process vs workers
     python bench.py --method-speed --threads 1             # updates/s of each method, and hours per run
     python bench.py --memory --tasks CarRun AntCircle      # peak memory of a run, small and DSRL-sized data
+    python bench.py --pins --threads 1 --batches 512       # what the CPU pins (reproducible.py) cost, in ratios
 
 Run them on a quiet machine (no sweep or build beside them), and compare ratios measured in one run: the
 machines differ (docs/throughput.md). Sweeps and their reports are sweep.py's.
@@ -354,6 +355,34 @@ def method_speed(methods: list[str], seconds: float, batches: list[int], threads
     return "\n".join(lines)
 
 
+def pins_cost(methods: list[str], seconds: float, batches: list[int], threads: list[int], rounds: int = 5) -> str:
+    """Updates/s of each method's update with the CPU pins (reproducible.py) and without (CARL_CPU_PINS=0), each
+    setting in its own process (the pins act when the libraries load), alternating `rounds` times; the medians and
+    their ratio."""
+    import subprocess
+
+    rates: dict[tuple[str, str, str, str], list[float]] = {}
+    for _ in range(rounds):
+        for setting, pins in (("pinned", "1"), ("unpinned", "0")):
+            command = [sys.executable, __file__, "--method-speed", "--seconds", str(seconds), "--methods", *methods,
+                       "--batches", *map(str, batches), "--threads", *map(str, threads)]
+            shown = subprocess.run(command, capture_output=True, text=True, check=True,
+                                   env=os.environ | {"CARL_CPU_PINS": pins}).stdout
+            for row in shown.splitlines():
+                cells = [c.strip() for c in row.strip("|").split("|")]
+                if len(cells) == 7 and cells[1] == "cpu":
+                    rates.setdefault((cells[0], cells[2], cells[3], setting), []).append(float(cells[4]))
+    median = lambda values: sorted(values)[len(values) // 2]  # noqa: E731
+    lines = ["| method | threads | batch | pinned updates/s | unpinned updates/s | pinned / unpinned |",
+             "|---|---|---|---|---|---|"]
+    for method, thread_count, batch, setting in rates:
+        if setting == "pinned" and (method, thread_count, batch, "unpinned") in rates:
+            on, off = median(rates[method, thread_count, batch, "pinned"]), median(rates[method, thread_count, batch,
+                                                                                         "unpinned"])
+            lines.append(f"| {method} | {thread_count} | {batch} | {on:.1f} | {off:.1f} | {on / off:.3f} |")
+    return "\n".join(lines + [f"medians of {rounds} alternating rounds of {seconds:g} s each"])
+
+
 def matmul_peak(batch: int, hidden: int, device: str) -> float:
     """GFLOP/s of the update's dominant matmul shape, (batch x hidden) @ (hidden x hidden)."""
     import torch
@@ -503,6 +532,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     job.add_argument("--eval-speed", action="store_true", help="time evaluation episodes on --tasks")
     job.add_argument("--method-speed", action="store_true",
                      help="updates/s of each of --methods' own update, and the hours that makes of a run")
+    job.add_argument("--pins", action="store_true",
+                     help="updates/s of --methods' update with the CPU pins and without (CARL_CPU_PINS=0), "
+                          "alternating processes, and the ratio (default methods: CARL BC-Safe COptiDICE)")
     job.add_argument("--memory", action="store_true",
                      help="peak resident memory of a run of each of --methods (default: CARL) on each of --tasks, "
                           "on synthetic files of --transitions")
@@ -522,12 +554,13 @@ def parse_args(argv=None) -> argparse.Namespace:
                         f"{' '.join(SPEED_METHODS)}; --profile, --memory: CARL)")
     args = p.parse_args(argv)
     args.batches = args.batches or ([512] if args.profile else [512, 256])
-    args.methods = args.methods or (["CARL"] if args.profile or args.memory else list(SPEED_METHODS))
+    args.methods = args.methods or (["CARL"] if args.profile or args.memory else
+                                    ["CARL", "BC-Safe", "COptiDICE"] if args.pins else list(SPEED_METHODS))
     try:
         args.tasks = [world.resolve_task(name) for name in args.tasks]
     except ValueError as err:
         p.error(str(err))
-    if args.method_speed or args.profile or args.memory:
+    if args.method_speed or args.profile or args.memory or args.pins:
         import sweep
 
         unknown = sorted(set(args.methods) - set(sweep.METHODS))
@@ -551,6 +584,8 @@ def main(argv=None) -> None:
         print("\n\n".join(profile_update(method, batch) for method in args.methods for batch in args.batches))
     elif args.eval_speed:
         print(evaluation_speed(args.tasks))
+    elif args.pins:
+        print(pins_cost(args.methods, args.seconds, args.batches, args.threads))
     elif args.memory:
         try:
             print(memory_use(args.tasks, args.methods, args.transitions))
