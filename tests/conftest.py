@@ -20,6 +20,34 @@ settings.register_profile("dev", max_examples=200, deadline=None)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
 
 
+ROOT = Path(__file__).resolve().parents[1]
+NOT_THE_TESTS = {".git", ".venv", "__pycache__", ".hypothesis", ".pytest_cache"}  # tools' own caches
+
+
+def repository_files() -> set[Path]:
+    """Every path in the repository but version control's, the virtualenv's and the tools' caches."""
+    found, stack = set(), [ROOT]
+    while stack:
+        for path in stack.pop().iterdir():
+            if path.name not in NOT_THE_TESTS:
+                found.add(path.relative_to(ROOT))
+                if path.is_dir() and not path.is_symlink():
+                    stack.append(path)
+    return found
+
+
+def pytest_sessionstart(session):
+    session.config.repository_before = repository_files()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Tests write only under their tmp paths: a file the suite left in the repository fails the run."""
+    left = sorted(repository_files() - session.config.repository_before)
+    if left:
+        print(f"\nthe tests left files in the repository: {', '.join(map(str, left[:10]))}", flush=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
 @pytest.fixture(autouse=True)
 def empty_dataset_directories(tmp_path_factory, monkeypatch):
     """Every test sees empty dataset directories, so none reads the user's data or leaves a build in it (a sweep
