@@ -10,7 +10,11 @@
   4. which budget Eq. 5 compares Q_c with: CARL-discounted (OSRL's per-step threshold) at seed 10 on the seven
      other Bullet tasks, the quick builds and the 200k runs first; once both rules have all 10 paper-budget tasks,
      the default rule (docs/results.md: its decision rule) at seeds 20 and 30 where its seed 10 is close (a
-     normalized cost of 0.5-2, or any of its last five evaluations over 1).
+     normalized cost of 0.5-2, or any of its last five evaluations over 1); then the default rule on the eight
+     Safety-Gymnasium navigation tasks at the cpu preset (bench_runs/cpu_sg; seeds 20 and 30 where seed 10 took
+     under 15 minutes) and at the paper's 400k on CarCircle1 and PointGoal1; last, the default rule and BC-Safe
+     on CarRun, BallCircle and DroneCircle's files cut to DSRL's reward range (bench_runs/paper_dsrl_range;
+     `collect.py --reward-range dsrl --source`, written beside the task's file).
 
 A run counts as finished where its sweep folder or its exported copy (docs/results/<sweep>/, the committed rows)
 has an eval.json of its updates: a new machine does not run the committed runs again.
@@ -70,6 +74,7 @@ class Stage:
     tasks: list[str]
     methods: list[str]
     seeds: list[int]
+    data: str = "all"  # "dsrl": the task's file cut to DSRL's reward range (collect.py --reward-range dsrl)
 
 
 PAPER_TASKS = BULLET + ["AntVelocity", "HalfCheetahVelocity"]
@@ -127,7 +132,23 @@ def default_rule(out: Path) -> str | None:
     return "CARL-discounted" if discounted_wins else "CARL"
 
 
-def plan(paper: Path, osrl: Path) -> list[Stage]:
+SG_NAVIGATION = ["PointCircle1", "CarCircle1", "PointCircle2", "CarCircle2", "PointGoal1", "CarGoal1", "PointGoal2",
+                 "CarGoal2"]  # Safety-Gymnasium beyond Velocity, the quicker builds first
+QUICK_RUN_S = 15 * 60  # a cpu-preset run under this gets seeds 20 and 30 too
+
+
+def quick_tasks(out: Path, method: str, tasks: list[str]) -> list[str]:
+    """The tasks whose finished seed-10 run of `method` took under QUICK_RUN_S of wall time (progress.csv)."""
+    quick = []
+    for task in tasks:
+        result = result_of(out, task, method)
+        row = last_row(result.parent) if result else None
+        if row and float(row["time_s"]) < QUICK_RUN_S:
+            quick.append(task)
+    return quick
+
+
+def plan(paper: Path, osrl: Path, sg: Path | None = None, dsrl_range: Path | None = None) -> list[Stage]:
     """The queue's stages in order, with today's close verdicts."""
     stages = [Stage("paper", paper, BULLET, ["CARL"], [10])]
     for task in BULLET:
@@ -146,8 +167,20 @@ def plan(paper: Path, osrl: Path) -> list[Stage]:
     stages.append(Stage("paper", paper, quick_first, ["CARL-discounted"], [10]))
     rule = default_rule(paper)
     if rule:
-        stages.append(Stage("paper", paper, close_tasks(paper, rule, five_last=True), [rule], [20, 30]))
+        sg, dsrl_range = sg or paper.with_name("cpu_sg"), dsrl_range or paper.with_name("paper_dsrl_range")
+        stages += [Stage("paper", paper, close_tasks(paper, rule, five_last=True), [rule], [20, 30]),
+                   Stage("cpu", sg, SG_NAVIGATION, [rule], [10]),
+                   Stage("cpu", sg, quick_tasks(sg, rule, SG_NAVIGATION), [rule], [20, 30]),
+                   Stage("paper", paper, ["CarCircle1", "PointGoal1"], [rule], [10]),
+                   Stage("paper", dsrl_range, ["CarRun", "BallCircle", "DroneCircle"], [rule, "BC-Safe"], [10],
+                         data="dsrl")]
     return stages
+
+
+def dataset_of(task: str, data: str) -> Path:
+    """The file a stage's runs of `task` train on: the task's own, or its cut to DSRL's reward range beside it."""
+    path = collect.find_dataset(task, build=False)
+    return path if data == "all" else path.with_name(f"{path.stem}-dsrl-range.hdf5")
 
 
 def jobs_to_run(stages: list[Stage], set_aside: bool = False) -> list[tuple[tuple, int]]:
@@ -161,11 +194,12 @@ def jobs_to_run(stages: list[Stage], set_aside: bool = False) -> list[tuple[tupl
             run_dir, steps = spec.directory(stage.out), preset["steps"] or world.TASKS[spec.task].default_steps
             if run_dir in jobs or sweep.finished(run_dir, steps) or sweep.finished(exported(run_dir), steps):
                 continue
-            data = collect.find_dataset(spec.task, build=False)
+            data = dataset_of(spec.task, stage.data)
             if set_aside:
                 set_aside_if_on_other_data(run_dir, data)
             run = sweep.command_for(spec, preset, data, run_dir, preset["steps"])
-            job = (spec, [sys.executable, __file__, "--build-then-run", spec.task, "--", *run], run_dir)
+            build = spec.task if stage.data == "all" else f"{spec.task}:{stage.data}"
+            job = (spec, [sys.executable, __file__, "--build-then-run", build, "--", *run], run_dir)
             jobs[run_dir] = (job, steps)
     return list(jobs.values())
 
@@ -240,10 +274,26 @@ def build_once(task: str, learners_at_a_time: int) -> None:
         raise SystemExit(143)
 
 
-def build_then_run(task: str, command: list[str]) -> None:
+def cut_to_dsrl_range_once(task: str) -> None:
+    """The task's file cut to DSRL's reward range, written beside it if it is missing, under its own lock."""
+    signal.signal(signal.SIGTERM, world.raise_terminated)
+    full, cut = dataset_of(task, "all"), dataset_of(task, "dsrl")
+    try:
+        with cut.with_name(cut.name + ".lock").open("w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if not cut.exists():
+                collect.main(["--task", task, "--reward-range", "dsrl", "--source", str(full), "--out", str(cut)])
+    except world.Terminated:
+        raise SystemExit(143)
+
+
+def build_then_run(build: str, command: list[str]) -> None:
     """A job's body: the task's dataset built if it is missing (one learner at a time: the other core is the other
-    job's), then the run in this process's place."""
+    job's), for TASK:dsrl also its cut to DSRL's reward range, then the run in this process's place."""
+    task, _, data = build.partition(":")
     build_once(task, 1)
+    if data == "dsrl":
+        cut_to_dsrl_range_once(task)
     os.execv(command[0], command)
 
 
@@ -310,6 +360,11 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="the paper-preset runs' sweep directory (default: bench_runs/paper)")
     p.add_argument("--osrl-out", type=Path, default=ROOT / "bench_runs" / "cpu_osrl",
                    help="the OSRL runs' sweep directory, cpu preset (default: bench_runs/cpu_osrl)")
+    p.add_argument("--sg-out", type=Path, default=ROOT / "bench_runs" / "cpu_sg",
+                   help="the Safety-Gymnasium navigation runs' sweep directory, cpu preset "
+                        "(default: bench_runs/cpu_sg)")
+    p.add_argument("--range-out", type=Path, default=ROOT / "bench_runs" / "paper_dsrl_range",
+                   help="the runs on files cut to DSRL's reward range (default: bench_runs/paper_dsrl_range)")
     p.add_argument("--workers", type=int, default=2, help="runs at a time (default: 2, one per core here)")
     p.add_argument("--carry", type=Path, metavar="DIR",
                    help="a folder that outlives the machine: its runs are brought back at the start, and the "
@@ -328,7 +383,7 @@ def main(argv=None) -> None:
     if argv[:1] == ["--build-then-run"]:  # a job's own body: --build-then-run TASK -- COMMAND ...
         build_then_run(argv[1], argv[3:])
     args = parse_args(argv)
-    outs = {args.paper_out.name: args.paper_out, args.osrl_out.name: args.osrl_out}
+    outs = {out.name: out for out in (args.paper_out, args.osrl_out, args.sg_out, args.range_out)}
     if args.carry and not args.dry_run:
         bring_back(args.carry, outs)
     attempted: set[Path] = set()  # a run that failed in one round is not retried in the next (rerun to retry it)
@@ -343,7 +398,7 @@ def run_queue(args: argparse.Namespace, attempted: set[Path]) -> None:
     """Rounds of the plan's runs not yet attempted, until none is left; `attempted` collects their folders."""
     failed = []
     while True:
-        stages = plan(args.paper_out, args.osrl_out)
+        stages = plan(args.paper_out, args.osrl_out, args.sg_out, args.range_out)
         planned = [(job, steps) for job, steps in jobs_to_run(stages, set_aside=not args.dry_run)
                    if job[2] not in attempted]
         jobs = [job for job, _ in planned]

@@ -81,8 +81,8 @@ def test_the_default_rule_is_decided_once_both_rules_have_all_ten_tasks(tmp_path
     (tmp_path / "BallRun" / "CARL-discounted" / "kappa5" / "seed10" / "eval.json").write_text(
         json.dumps({"steps": 200_000, "safe": False, "norm_reward_mean": 0.5, "norm_cost_mean": 1.5}))
     assert queue.default_rule(tmp_path) == "CARL-discounted"  # safe on 9 of 10, as many as CARL
-    assert queue.plan(tmp_path, tmp_path / "osrl")[-1] == queue.Stage(
-        "paper", tmp_path, ["BallRun"], ["CARL-discounted"], [20, 30])  # its close verdict gets two more seeds
+    assert queue.Stage("paper", tmp_path, ["BallRun"], ["CARL-discounted"], [20, 30]) in queue.plan(
+        tmp_path, tmp_path / "osrl")  # its close verdict gets two more seeds
     (tmp_path / "CarRun" / "CARL-discounted" / "kappa5" / "seed10" / "eval.json").write_text(
         json.dumps({"steps": 200_000, "safe": False, "norm_reward_mean": 0.5, "norm_cost_mean": 3.0}))
     assert queue.default_rule(tmp_path) == "CARL"  # safe on 8 of 10 against CARL's 9
@@ -194,7 +194,7 @@ def test_a_run_waits_for_its_tasks_build_and_stops_on_sigterm_while_it_waits():
 def test_a_tiny_queue_runs_to_its_end_and_a_second_start_has_nothing_to_do(tmp_path, monkeypatch, capsys):
     carrun_dataset()
     out = tmp_path / "runs"
-    monkeypatch.setattr(queue, "plan", lambda paper, osrl: [queue.Stage("smoke", out, ["CarRun"], ["CARL"], [10])])
+    monkeypatch.setattr(queue, "plan", lambda *outs: [queue.Stage("smoke", out, ["CarRun"], ["CARL"], [10])])
     queue.main(["--workers", "1"])
     result = json.loads((out / "CarRun" / "CARL" / "kappa5" / "seed10" / "eval.json").read_text())
     assert result["steps"] == 200
@@ -206,7 +206,7 @@ def test_a_tiny_queue_runs_to_its_end_and_a_second_start_has_nothing_to_do(tmp_p
 def test_a_failed_run_is_not_retried_in_the_same_start_and_the_queue_exits_1(tmp_path, monkeypatch, capsys):
     carrun_dataset()
     out = tmp_path / "runs"
-    monkeypatch.setattr(queue, "plan", lambda paper, osrl: [queue.Stage("smoke", out, ["CarRun"], ["CARL"], [10])])
+    monkeypatch.setattr(queue, "plan", lambda *outs: [queue.Stage("smoke", out, ["CarRun"], ["CARL"], [10])])
     rounds = []
     monkeypatch.setattr(queue.sweep, "run_sweep",
                         lambda jobs, *_: rounds.append(jobs) or [(spec, "boom") for spec, _, _ in jobs])
@@ -219,7 +219,7 @@ def test_a_failed_run_is_not_retried_in_the_same_start_and_the_queue_exits_1(tmp
 def test_the_dry_run_counts_a_started_runs_updates_from_its_last_row(tmp_path, monkeypatch, capsys):
     carrun_dataset()
     out = tmp_path / "runs"
-    monkeypatch.setattr(queue, "plan", lambda paper, osrl: [queue.Stage("smoke", out, ["CarRun"], ["CARL"], [10, 20])])
+    monkeypatch.setattr(queue, "plan", lambda *outs: [queue.Stage("smoke", out, ["CarRun"], ["CARL"], [10, 20])])
     started = out / "CarRun" / "CARL" / "kappa5" / "seed10"
     started.mkdir(parents=True)
     (started / "progress.csv").write_text("step,time_s\n50,1.0\n150,3.0\n")
@@ -232,7 +232,7 @@ def test_the_dry_run_says_how_long_at_each_methods_own_rate(tmp_path, monkeypatc
     are 12000 s, 3.3 h on one worker; BC-Safe has no run with a row yet, so it is named and not counted."""
     carrun_dataset()
     out = tmp_path / "runs"
-    monkeypatch.setattr(queue, "plan", lambda paper, osrl: [
+    monkeypatch.setattr(queue, "plan", lambda *outs: [
         queue.Stage("smoke", out, ["CarRun"], ["CARL", "BC-Safe"], [10, 20])])
     started = out / "CarRun" / "CARL" / "kappa5" / "seed10"
     started.mkdir(parents=True)
@@ -246,3 +246,34 @@ def test_workers_below_one_are_refused():
     with pytest.raises(SystemExit) as stop:
         queue.main(["--workers", "0"])
     assert stop.value.code == 2
+
+
+def test_after_the_decision_come_safety_gymnasium_and_the_files_cut_to_dsrls_range(tmp_path):
+    for task in queue.PAPER_TASKS:
+        finish_pair(tmp_path, task, (0.60, 0.2), (0.58, 0.1))
+    assert queue.default_rule(tmp_path) == "CARL-discounted"
+    sg, cut = tmp_path.with_name("sg"), tmp_path.with_name("cut")
+    quick = sweep.RunSpec("PointCircle1", "CARL-discounted", 10, 10.0).directory(sg)
+    slow = sweep.RunSpec("CarGoal1", "CARL-discounted", 10, 10.0).directory(sg)
+    for run_dir, seconds in [(quick, 600.0), (slow, 1500.0)]:
+        finish(run_dir, 15_000)
+        (run_dir / "progress.csv").write_text(f"step,time_s\n15000,{seconds}\n")
+    stages = queue.plan(tmp_path, tmp_path / "osrl", sg, cut)
+    assert queue.Stage("cpu", sg, ["PointCircle1"], ["CARL-discounted"], [20, 30]) in stages  # under 15 min
+    assert stages[-1] == queue.Stage("paper", cut, ["CarRun", "BallCircle", "DroneCircle"],
+                                     ["CARL-discounted", "BC-Safe"], [10], data="dsrl")
+    (spec, command, _), _ = queue.jobs_to_run([stages[-1]])[0]
+    assert command[2:5] == ["--build-then-run", "CarRun:dsrl", "--"]
+    data = command[command.index("--dataset") + 1]
+    assert data == str(world.cached_dataset_path(world.TASKS["CarRun"])).replace(".hdf5", "-dsrl-range.hdf5")
+
+
+def test_a_cut_to_dsrls_range_is_made_once_from_the_tasks_file(monkeypatch):
+    made, ran = [], []
+    monkeypatch.setattr(collect, "main", lambda argv: made.append(argv))
+    monkeypatch.setattr(queue.os, "execv", lambda program, command: ran.append(command))
+    carrun_dataset()
+    queue.build_then_run("CarRun:dsrl", ["/bin/echo", "run"])
+    full = collect.find_dataset("CarRun", build=False)
+    assert made == [["--task", "CarRun", "--reward-range", "dsrl", "--source", str(full), "--out",
+                     str(queue.dataset_of("CarRun", "dsrl"))]] and ran == [["/bin/echo", "run"]]
