@@ -1,28 +1,44 @@
-"""Put the committed reports' result tables into the README, after a `sweep.py --report ... --export/--merge`.
+"""Put the committed reports' result tables into the README and docs/results.md, after a `sweep.py --report
+... --export/--merge`.
 
-Each report's table replaces the README's table that begins with the same two header cells (columns may have been
-added), and its summary line ("Safe on: ...", "Same verdict as the paper's: ...") replaces the start of the
-paragraph after it; the paragraph's own sentences after the summary stay. The rest of the README is left as it is.
-tests/test_readme.py checks that the README and the reports agree; this makes them agree.
+docs/results.md holds three reports' tables as they are: the paper-budget table (docs/results/paper/budget.md),
+the side-by-side with the paper's Table 1 (docs/results/table1_side_by_side/paper.md) and the cpu preset's table
+(docs/results/cpu_readme/safety.md). The README holds one table made from the committed files alone: per
+paper-budget task, the paper's CARL (docs/results/paper_table1.csv) beside this project's CARL and BC-Safe and
+the best safe other method at that budget (budget.md's cells, copied as they are).
 
-    python scripts/readme_tables.py            # rewrite README.md, naming the tables that changed
+Each table replaces the table in its file that begins with the same two header cells (columns may have been added),
+and its summary line ("Safe on: ...", "Same verdict as the paper's: ...") replaces the start of the paragraph after
+it; the paragraph's own sentences after the summary stay. The rest of each file is left as it is.
+tests/test_readme.py checks that the files and the reports agree; this makes them agree.
+
+    python scripts/readme_tables.py            # rewrite README.md and docs/results.md, naming the tables that changed
     python scripts/readme_tables.py --check    # exit 1 where a table differs, writing nothing
 """
 from __future__ import annotations
 
 import argparse
+import csv
 import re
 import sys
 import textwrap
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# report file -> the option of the sweep.py --report command (quoted in the README) that wrote it
-REPORTS = {"docs/results/paper/budget.md": "--export docs/results/paper",
-           "docs/results/table1_side_by_side/paper.md": "--out docs/results/table1_side_by_side",
-           "docs/results/cpu_readme/safety.md": "--out docs/results/cpu_readme"}
+BUDGET = "docs/results/paper/budget.md"
+SIDE_BY_SIDE = "docs/results/table1_side_by_side/paper.md"
+CPU = "docs/results/cpu_readme/safety.md"
+PAPER_CSV = "docs/results/paper_table1.csv"
+# report file -> the option of the sweep.py --report command (quoted in the file that holds it) that wrote it
+REPORTS = {BUDGET: "--export docs/results/paper",
+           SIDE_BY_SIDE: "--out docs/results/table1_side_by_side",
+           CPU: "--out docs/results/cpu_readme"}
+README_TABLE = "the README's table"  # made by readme_table() from BUDGET and PAPER_CSV
+# file -> the tables it holds
+TARGETS = {"README.md": [README_TABLE], "docs/results.md": list(REPORTS)}
+OTHERS = ("CARL-discounted", "TD3-BC-Lag")  # the other methods budget.md has, candidates for "best other safe"
 SUMMARY = re.compile(r"^(Safe on|Same verdict as the paper's): .*?\d+ of \d+\.")  # the report's line, in a paragraph
-WIDTH = 117  # the README's prose lines
+WIDTH = 117  # the prose lines
 
 
 def table_and_summary(report_text: str) -> tuple[list[str], str]:
@@ -33,13 +49,68 @@ def table_and_summary(report_text: str) -> tuple[list[str], str]:
     return rows, next(line for line in after if line.strip())
 
 
-def replace_table(readme: str, rows: list[str], summary: str) -> str:
-    """The README with the table whose first two header cells are rows[0]'s, and its summary, replaced."""
-    lines = readme.splitlines()
+def cells(row: str) -> list[str]:
+    """A markdown table row's cells, stripped."""
+    return [cell.strip() for cell in row.strip().strip("|").split("|")]
+
+
+def records(rows: list[str]) -> list[dict[str, str]]:
+    """A markdown table (header, rule, rows) as one dict per row, keyed by the header's cells."""
+    header = cells(rows[0])
+    return [dict(zip(header, cells(row))) for row in rows[2:]]
+
+
+def reward(cell: str) -> float:
+    """The reward of a cell such as '✓ 0.85 / 0.00 (1 seed)'."""
+    return float(cell.split()[1])
+
+
+def paper_carl(root: Path = ROOT) -> dict[str, str]:
+    """The paper's Table 1 CARL cell per task, '✓ reward / cost' (safe iff the normalized cost is <= 1)."""
+    with open(root / PAPER_CSV, newline="") as file:
+        return {row["task"]: f"{'✓' if float(row['norm_cost_mean']) <= 1 else '†'} "
+                             f"{row['norm_reward_mean']} / {row['norm_cost_mean']}"
+                for row in csv.DictReader(file) if row["method"] == "CARL" and row["paper_table"] == "1"}
+
+
+def readme_table(root: Path = ROOT) -> tuple[list[str], str]:
+    """The README's table and its summary line, from budget.md's cells and the paper's Table 1."""
+    budget = records(table_and_summary((root / BUDGET).read_text())[0])
+    paper = paper_carl(root)
+    header = ["task", "updates x batch", "CARL, paper", "CARL, here", "BC-Safe, here", "best other safe, here"]
+    rows = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    safe = {"CARL, paper": [], "CARL, here": [], "BC-Safe, here": [], **{method: [] for method in OTHERS}}
+    for row in budget:
+        task = row["task"]
+        if task not in paper:
+            raise ValueError(f"{PAPER_CSV} has no Table 1 CARL row for {task}")
+        ran = {method: row.get(method, "") for method in OTHERS if row.get(method, "")}
+        best = max((method for method, cell in ran.items() if cell.startswith("✓")),
+                   key=lambda method: reward(ran[method]), default=None)
+        line = [task, row["updates x batch"], paper[task], row["CARL"], row["BC-Safe"] or "not run",
+                f"{best} {ran[best]}" if best else "none safe"]
+        rows.append("| " + " | ".join(line) + " |")
+        for name, cell in [("CARL, paper", paper[task]), ("CARL, here", row["CARL"]),
+                           ("BC-Safe, here", row["BC-Safe"]), *ran.items()]:
+            if cell:
+                safe[name].append(cell.startswith("✓"))
+    summary = "Safe on: " + "; ".join(f"{name} {sum(verdicts)} of {len(verdicts)}"
+                                      for name, verdicts in safe.items() if verdicts) + "."
+    return rows, summary
+
+
+def table_for(source: str, root: Path = ROOT) -> tuple[list[str], str]:
+    """The rows and summary line that `source` (a report, or README_TABLE) puts into its file."""
+    return readme_table(root) if source == README_TABLE else table_and_summary((root / source).read_text())
+
+
+def replace_table(text: str, rows: list[str], summary: str) -> str:
+    """The text with the table whose first two header cells are rows[0]'s, and its summary, replaced."""
+    lines = text.splitlines()
     anchor = "|".join(rows[0].split("|")[:3]) + "|"
     starts = [i for i, line in enumerate(lines) if line.startswith(anchor)]
     if len(starts) != 1:
-        raise ValueError(f"{len(starts)} tables in the README begin with {anchor!r}; expected one")
+        raise ValueError(f"{len(starts)} tables begin with {anchor!r}; expected one")
     start = end = starts[0]
     while end < len(lines) and lines[end].startswith("|"):
         end += 1
@@ -52,41 +123,47 @@ def replace_table(readme: str, rows: list[str], summary: str) -> str:
     paragraph = " ".join(lines[first:last])
     old_summary = SUMMARY.match(paragraph)
     if old_summary is None:
-        raise ValueError(f"the paragraph after the README's {anchor!r} table does not start with a summary line")
+        raise ValueError(f"the paragraph after the {anchor!r} table does not start with a summary line")
     new_paragraph = summary + paragraph[old_summary.end():]
     wrapped = lines[first:last] if new_paragraph == paragraph else textwrap.wrap(  # the same words keep their lines
         new_paragraph, WIDTH, break_long_words=False, break_on_hyphens=False)
     new_lines = lines[:start] + rows + lines[end:first] + wrapped + lines[last:]
-    return "\n".join(new_lines) + ("\n" if readme.endswith("\n") else "")
+    return "\n".join(new_lines) + ("\n" if text.endswith("\n") else "")
 
 
-def refresh(readme: str, root: Path = ROOT) -> tuple[str, list[str]]:
-    """The README with every report's table put in, and the reports whose table changed."""
+def refresh(text: str, sources: list[str], root: Path = ROOT) -> tuple[str, list[str]]:
+    """The text with each source's table put in, and the sources whose table changed."""
     changed = []
-    for report in REPORTS:
-        updated = replace_table(readme, *table_and_summary((root / report).read_text()))
-        if updated != readme:
-            changed.append(report)
-        readme = updated
-    return readme, changed
+    for source in sources:
+        updated = replace_table(text, *table_for(source, root))
+        if updated != text:
+            changed.append(source)
+        text = updated
+    return text, changed
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="exit 1 where a table differs; write nothing")
-    parser.add_argument("--readme", type=Path, default=ROOT / "README.md", help="the README (default: the repo's)")
+    parser.add_argument("--root", type=Path, default=ROOT,
+                        help="the folder whose README.md and docs/results.md to check or rewrite (default: the "
+                             "repository's); the reports are always the repository's")
     args = parser.parse_args(argv)
-    try:
-        readme, changed = refresh(args.readme.read_text())
-    except (OSError, ValueError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        raise SystemExit(2)
-    if args.check:
-        print("\n".join(f"differs: {report}" for report in changed) or "the README's tables are the reports'")
-        raise SystemExit(1 if changed else 0)
-    if changed:
-        args.readme.write_text(readme)
-    print("\n".join(f"updated from {report}" for report in changed) or "nothing to update")
+    differ = []
+    for target, sources in TARGETS.items():
+        path = args.root / target
+        try:
+            text, changed = refresh(path.read_text(), sources)
+        except (OSError, ValueError) as err:
+            print(f"error: {target}: {err}", file=sys.stderr)
+            raise SystemExit(2)
+        differ += [(target, source) for source in changed]
+        if changed and not args.check:
+            path.write_text(text)
+    verb = "differs" if args.check else "updated"
+    print("\n".join(f"{verb}: {target} from {source}" for target, source in differ)
+          or ("the tables are the reports'" if args.check else "nothing to update"))
+    raise SystemExit(1 if args.check and differ else 0)
 
 
 if __name__ == "__main__":
