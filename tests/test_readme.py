@@ -18,8 +18,6 @@ readme_tables = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(readme_tables)
 REPORTS, TARGETS = readme_tables.REPORTS, readme_tables.TARGETS
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
-# a heading another change adds to docs/datasets.md; until it lands, a link to it is not yet checkable
-PENDING = {("docs/datasets.md", "the-same-bytes-on-every-cpu")}
 
 
 def words(text: str) -> str:
@@ -173,7 +171,7 @@ def test_every_link_lands_on_a_file_and_a_heading_that_exist(doc):
         relative = path.relative_to(ROOT).as_posix() if path.is_relative_to(ROOT) else str(path)
         if not path.exists():
             broken.append(target)
-        elif anchor and path.suffix == ".md" and anchor not in anchors(path) and (relative, anchor) not in PENDING:
+        elif anchor and path.suffix == ".md" and anchor not in anchors(path):
             broken.append(target)
     assert broken == [], f"{doc.name}: links to nothing: {broken}"
 
