@@ -9,7 +9,7 @@
   3. CDT on CarRun and DroneRun (cpu), CPQ, COptiDICE and CDT at seeds 20 and 30 where close;
   4. which budget Eq. 5 compares Q_c with: CARL-discounted (OSRL's per-step threshold) at seed 10 on the seven
      other Bullet tasks, the quick builds and the 200k runs first; once both rules have all 10 paper-budget tasks,
-     the default rule (docs/results.md, "Which rule is the default: the decision rule") at seeds 20 and 30 where
+     the default rule (docs/results.md, "The default rule, decided before the runs") at seeds 20 and 30 where
      its seed 10 is close (a normalized cost of 0.5-2, or any of its last five evaluations over 1); then the
      default rule on the eight Safety-Gymnasium navigation tasks at the cpu preset (bench_runs/cpu_sg; seeds 20
      and 30 where seed 10 took under 15 minutes) and at the paper's 400k on CarCircle1 and PointGoal1; last, the
