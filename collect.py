@@ -24,17 +24,21 @@ from __future__ import annotations
 
 import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code paths before they load
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
+import os
 import queue
 import shutil
 import signal
 import sys
+import threading
 import time
 import traceback
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 import offline_world as world
@@ -428,15 +432,25 @@ def collect_episodes(cfg: CollectConfig, progress: bool = True, partial: Path | 
                 running.discard(worker)
             else:
                 raise RuntimeError(f"learner {worker} failed:\n{message[2]}")
-    finally:
+    finally:  # a stop, an error or the end: no learner outlives the collection
         bar.close()
-        for proc in procs:
-            if proc.is_alive():
-                proc.terminate()
-            if proc.pid is not None:  # started
-                proc.join(timeout=10)
+        stop_learners(procs)
     episodes.sort(key=lambda e: (e.env_step, e.worker))
     return episodes
+
+
+def stop_learners(procs: list, grace_s: float = 10.0) -> None:
+    """End the learner processes that are still running: SIGTERM to all, then SIGKILL to any that has not ended
+    within `grace_s`, and reap them all."""
+    started = [proc for proc in procs if proc.pid is not None]
+    for proc in started:
+        if proc.is_alive():
+            proc.terminate()
+    for proc in started:
+        proc.join(timeout=grace_s)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -579,12 +593,52 @@ def episodes_from_file(path: Path, task: world.Task) -> list[Episode]:
             for i, (start, end) in enumerate(world.episode_bounds(data))]
 
 
+def output_problem(out: Path) -> str | None:
+    """Why a build could not write its dataset at `out`, in one line; None where it can. A build checks it before
+    it starts: a collection takes minutes to hours, and its end is no time to find out."""
+    if out.is_dir():
+        return f"{out} is a directory; name the hdf5 file to write in it (e.g. {out / 'dataset.hdf5'})"
+    if out.exists() and not h5py.is_hdf5(out):
+        return f"{out} exists and is not an hdf5 file; a build would replace it"
+    folder = next(parent for parent in out.absolute().parents if parent.exists())  # the first that exists
+    if not folder.is_dir():
+        return f"{out} cannot be written: {folder} is not a directory"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"{out} cannot be written: {folder} is not writable"
+    return None
+
+
+@contextlib.contextmanager
+def sigterm_raises():
+    """SIGTERM raises world.Terminated inside the block where it would otherwise kill the process on the spot (a
+    caller that set no handler, such as carl.py building its data): the learners are ended, half-written files
+    removed, and the caller hears of the stop. A handler the caller set is left in place."""
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    if not in_main_thread or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        yield
+        return
+    signal.signal(signal.SIGTERM, world.raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def stopped(stop: BaseException, partial: Path | None) -> BaseException:
+    """The stop (KeyboardInterrupt or world.Terminated) again, with the one line that says what it left."""
+    resume = f"; the same command resumes the build from {partial}" if partial and has_checkpoints(partial) else ""
+    return type(stop)(f"interrupted; no dataset written{resume}")
+
+
 def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_steps: int | None = None,
                   workers: int = 2, episodes: int | None = None, progress: bool = True,
                   reward_range: str = "all", source: Path | None = None, cost_bins: int | None = None,
                   reward_bins: int | None = None, parallel: int | None = None) -> Path:
     """Collect (or read `source`), filter and balance, write <out> (default: world.cached_dataset_path) and
-    return its path. `parallel`: learners at a time (default: all `workers`); it changes the time, not the file."""
+    return its path. `parallel`: learners at a time (default: all `workers`); it changes the time, not the file.
+
+    Raises world.DataError where <out> cannot be written (before anything starts), and KeyboardInterrupt or
+    world.Terminated, with the line to print, when Ctrl-C or SIGTERM stops it; the learners have ended then."""
     task = world.get_task(task_name)
     cfg = task_config(task_name, seed=seed, env_steps=env_steps, workers=workers, episodes=episodes,
                       reward_range=reward_range, cost_bins=cost_bins, reward_bins=reward_bins)
@@ -593,9 +647,21 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
     if cfg.steps_total() < 1 or cfg.workers < 1 or (parallel is not None and parallel < 1):
         raise ValueError("env_steps, workers and parallel must be >= 1")
     out = Path(out) if out is not None else world.cached_dataset_path(task)
+    if problem := output_problem(out):
+        raise world.DataError(problem)
+    partial = None if source else partial_dir(out)
+    try:
+        with sigterm_raises():
+            return run_build(task, cfg, out, source, partial, progress, parallel)
+    except (KeyboardInterrupt, world.Terminated) as stop:
+        raise stopped(stop, partial) from None
+
+
+def run_build(task: world.Task, cfg: CollectConfig, out: Path, source: Path | None, partial: Path | None,
+              progress: bool, parallel: int | None) -> Path:
+    """build_dataset's work, once its settings are checked."""
     out.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    partial = None if source else partial_dir(out)
     if partial and any(resumed_at := open_partial(partial, cfg)):
         print(f"resuming the build from its checkpoints in {partial} (learners at "
               f"{', '.join(f'{steps:,}' for steps in resumed_at)} env steps)", file=sys.stderr)
@@ -607,15 +673,15 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
         raise
     if not collected:
         discard(partial)  # a rerun would resume a finished collection and fail again
-        raise RuntimeError(f"{task_name}: no episode finished in {cfg.steps_total()} env steps; use more --env-steps")
+        raise RuntimeError(f"{cfg.task}: no episode finished in {cfg.steps_total()} env steps; use more --env-steps")
     costs = np.array([e.cost for e in collected])
     rewards = np.array([e.reward for e in collected])
-    limits = reward_limits(task, reward_range)
+    limits = reward_limits(task, cfg.reward_range)
     keep = select_episodes(costs, rewards, task.episode_cost_max, cfg.target_episodes(task), cfg.cost_bins,
-                           cfg.reward_bins, np.random.default_rng(seed), limits)
+                           cfg.reward_bins, np.random.default_rng(cfg.seed), limits)
     if len(keep) == 0:
         discard(partial)
-        raise RuntimeError(f"{task_name}: no episode has cost <= {task.episode_cost_max:g} and reward in "
+        raise RuntimeError(f"{cfg.task}: no episode has cost <= {task.episode_cost_max:g} and reward in "
                            f"[{limits[0]:g}, {limits[1]:g}]; nothing to keep")
     kept = [collected[i] for i in keep]
     summary = build_summary(task, cfg, collected, kept, time.time() - start)
@@ -623,9 +689,8 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
         summary["resumed_at_env_steps"] = json.loads((partial / "build.json").read_text())["resumes"]
     kept_mask = np.zeros(len(collected), dtype=bool)
     kept_mask[keep] = True
-    plot_episodes(out.with_name(out.name + ".png"), task, collected, kept_mask)
-    attrs = {"task": task_name, "env_id": task.env_id, "seed": seed, "env_steps": cfg.steps_total(),
-             "episodes": len(kept), "reward_range": reward_range, "grid": f"{cfg.cost_bins}x{cfg.reward_bins}",
+    attrs = {"task": cfg.task, "env_id": task.env_id, "seed": cfg.seed, "env_steps": cfg.steps_total(),
+             "episodes": len(kept), "reward_range": cfg.reward_range, "grid": f"{cfg.cost_bins}x{cfg.reward_bins}",
              "version": world.__version__,
              "builder": "collect.py (SB3 PPO-Lagrangian)"}
     if source:
@@ -633,27 +698,58 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
         attrs |= {"builder": "collect.py --source (filtered)", "source": Path(source).name,
                   "source_sha256": summary["source_sha256"]}
         del attrs["env_steps"], summary["env_steps"]
-    world.write_json(summary, out.with_name(out.name + ".summary.json"))
-    world.save_dataset(out, assemble(kept), attrs)  # last: a file at `out` means the whole build finished
+    write_together({out.with_name(out.name + ".png"): lambda path: plot_episodes(path, task, collected, kept_mask),
+                    out.with_name(out.name + ".summary.json"): lambda path: world.write_json(summary, path),
+                    out: lambda path: world.save_dataset(path, assemble(kept), attrs)})
     discard(partial)
     print(summary_text(summary), file=sys.stderr)
     return out
 
 
+def write_together(writers: dict) -> None:
+    """Write each {path: write(path)} to a file beside its path, then move them all into place in their order:
+    where one write fails, none of the files is replaced, so no summary or plot is left of a dataset that was
+    never written, and what was there before stays. The dataset goes last: a file there means the build finished."""
+    staged = {path: path.with_name(f".{path.name}.{os.getpid()}.staged") for path in writers}
+    try:
+        for path, write in writers.items():
+            write(staged[path])
+        for path, staged_path in staged.items():
+            os.replace(staged_path, path)
+    finally:
+        for staged_path in staged.values():
+            staged_path.unlink(missing_ok=True)
+
+
 def find_dataset(task_name: str, build: bool = True) -> Path:
     """DSRL's file if the user has it, else the project's cache; build the dataset if neither exists (with
-    build=False, return the cache's path without building)."""
+    build=False, return the cache's path without building).
+
+    For the scripts that train on a task (carl.py, baselines.py, osrl_baselines.py, sweep.py): a cache that cannot
+    be written raises world.DataError before the build starts, and Ctrl-C or SIGTERM during the build ends the
+    process as collect.py does, with the learners ended, one line, and exit status 130 or 143."""
     task = world.get_task(task_name)
     found = world.existing_dataset(task)
     if found is not None or not build:
         return found or world.cached_dataset_path(task)
     path = world.cached_dataset_path(task)
+    if problem := output_problem(path):
+        raise world.DataError(problem)
     env_steps = DEFAULT_ENV_STEPS[world.resolve_task(task_name)]
     print(f"no dataset for {task_name} at {world.dsrl_dataset_path(task)} or {path}: building one with collect.py "
           f"({env_steps:,} env steps of online PPO-Lagrangian; about 15 minutes for CarRun on 2 cores, more for "
           f"other tasks, see docs/datasets.md). Ctrl-C stops it; the same command resumes it from its last "
           f"checkpoint.", file=sys.stderr)
-    return build_dataset(task_name, out=path)
+    try:
+        return build_dataset(task_name, out=path)
+    except (KeyboardInterrupt, world.Terminated) as stop:
+        print(f"\n{stop}", file=sys.stderr)
+        raise SystemExit(exit_status(stop)) from None
+
+
+def exit_status(stop: BaseException) -> int:
+    """The exit status of a process stopped by SIGTERM (143) or Ctrl-C (130), as a shell reports them."""
+    return 143 if isinstance(stop, world.Terminated) else 130
 
 
 def grid_defaults(axis: str) -> str:
@@ -716,6 +812,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--source {args.source}: no such file")
     if args.source and args.out is None:
         p.error("--source needs --out (the default path is the task's collected dataset)")
+    out = Path(args.out) if args.out else world.cached_dataset_path(world.TASKS[args.task])
+    if problem := output_problem(out):
+        p.error(f"--out {problem}" if args.out else f"{problem}; give another --out")
     return args
 
 
@@ -730,10 +829,8 @@ def main(argv: list[str] | None = None) -> None:
                              progress=not args.no_progress, reward_range=args.reward_range, source=args.source,
                              cost_bins=args.cost_bins, reward_bins=args.reward_bins, parallel=args.parallel)
     except (KeyboardInterrupt, world.Terminated) as stop:
-        partial = partial_dir(Path(args.out) if args.out else world.cached_dataset_path(world.TASKS[args.task]))
-        resume = f"; the same command resumes the build from {partial}" if has_checkpoints(partial) else ""
-        print(f"\ninterrupted; no dataset written{resume}", file=sys.stderr)
-        raise SystemExit(143 if isinstance(stop, world.Terminated) else 130)
+        print(f"\n{stop}", file=sys.stderr)
+        raise SystemExit(exit_status(stop)) from None
     except (RuntimeError, ValueError, OSError, world.DataError) as err:
         print(f"collect.py: error: {err}", file=sys.stderr)
         raise SystemExit(1)

@@ -21,12 +21,15 @@ from __future__ import annotations
 
 import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code paths before they load
 import argparse
+import contextlib
 import csv
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,7 +117,8 @@ def sweep_specs(tasks: list[str], methods: list[str], seeds: list[int],
         default_limit = world.TASKS[task].cost_limit
         extra = EXTRA_COST_LIMITS[world.TASKS[task].suite] if cost_limits is None else cost_limits
         for method in methods:
-            limits = [default_limit] + ([k for k in extra if k != default_limit] if method == "CARL" else [])
+            others = [k for k in extra if f"{k:g}" != f"{default_limit:g}"]  # a directory per kappa{k:g}
+            limits = [default_limit] + (others if method == "CARL" else [])
             specs += [RunSpec(task, method, seed, limit) for limit in limits for seed in seeds]
     return specs
 
@@ -190,7 +194,7 @@ def command_for(spec: RunSpec, preset: dict, data: Path, out: Path, steps: int |
 def finished(run_dir: Path, steps: int) -> bool:
     """The run has an eval.json of at least `steps` updates (a shorter finished run is extended by resuming)."""
     path = run_dir / "eval.json"
-    return path.exists() and json.loads(path.read_text())["steps"] >= steps
+    return path.exists() and read_json(path, {"steps": int})["steps"] >= steps
 
 
 def last_line(path: Path) -> str:
@@ -237,8 +241,7 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
 
     # Ray warns that it will stop hiding GPUs from tasks that ask for none; hiding them is what a CPU run wants
     warnings.filterwarnings("ignore", message=".*RAY_ACCEL_ENV_VAR_OVERRIDE_ON_ZERO.*", category=FutureWarning)
-    ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
-             log_to_driver=False, configure_logging=False)
+    start_ray(address, workers)
     remote_run = ray.remote(num_cpus=1, num_gpus=gpus_per_run, max_retries=0)(run_command)
     pending = {remote_run.remote(command, str(out)): spec for spec, command, out in jobs}
     failed = []
@@ -281,6 +284,82 @@ def run_sweep(jobs: list[tuple[RunSpec, list[str], Path]], address: str | None, 
     return failed
 
 
+def start_ray(address: str | None, workers: int) -> None:
+    """ray.init on a local instance of `workers` CPUs, or joining the cluster at `address`; a failure is one line.
+    Joining, Ray waits inside C++ for a cluster that does not answer, where no Python signal handler runs, so
+    there Ctrl-C and SIGTERM end the process from a thread (stops_end_process); nothing has started yet then."""
+    import ray
+
+    joining = stops_end_process("interrupted while joining the Ray cluster; no run started") if address else None
+    with joining or contextlib.nullcontext():
+        try:
+            ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
+                     log_to_driver=False, configure_logging=False)
+        except Exception as err:  # ConnectionError, RuntimeError, ...: Ray's own message runs to many lines
+            lines = str(err).strip().splitlines() or [type(err).__name__]
+            world.fail(f"--ray {address}: {lines[-1]}" if address else f"Ray did not start: {lines[-1]}", "sweep.py")
+
+
+def ray_host_port(address: str) -> tuple[str, int] | None:
+    """The host and port of a Ray address HOST:PORT or ray://HOST:PORT; None for auto and local, which Ray looks
+    up itself. ValueError, in one line, for anything else."""
+    if address in ("auto", "local"):
+        return None
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"--ray wants auto, HOST:PORT or ray://HOST:PORT, got {address!r}")
+    return host.strip("[]"), int(port)  # [::1]:6379
+
+
+def ray_unreachable(address: str, timeout_s: float = 3.0) -> str | None:
+    """Why no Ray cluster can answer at `address`, in one line; None where its port takes a TCP connection within
+    `timeout_s`, or where Ray looks the cluster up itself (auto, without RAY_ADDRESS). ray.init itself waits 20 s
+    and more where nothing answers, and on a closed port it waits on without end."""
+    if address == "auto" and os.environ.get("RAY_ADDRESS"):
+        address = os.environ["RAY_ADDRESS"]  # what ray.init would join
+    try:
+        host_port = ray_host_port(address)
+    except ValueError as err:
+        return str(err)
+    if host_port is None:
+        return None
+    try:
+        socket.create_connection(host_port, timeout=timeout_s).close()
+    except OSError as err:  # refused, unreachable, no answer within timeout_s, an unknown host
+        return f"--ray {address}: no Ray cluster answers there ({err.strerror or err or 'no answer'})"
+    return None
+
+
+@contextlib.contextmanager
+def stops_end_process(message: str):
+    """Inside the block, Ctrl-C and SIGTERM end the process with `message` and exit status 130 or 143, even while
+    the main thread waits in C code that does not come back to Python (where a Python handler would wait with it):
+    a thread reads the signal numbers that Python's own C handler writes to the wakeup fd."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
+    previous = signal.set_wakeup_fd(write_end, warn_on_full_buffer=False)
+
+    def watch() -> None:
+        while (signum := os.read(read_end, 1)[0]) != 0:  # 0: the block has ended
+            if signum in (signal.SIGINT, signal.SIGTERM):
+                print(f"\n{message}", file=sys.stderr, flush=True)
+                os._exit(143 if signum == signal.SIGTERM else 130)
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        yield
+    finally:
+        signal.set_wakeup_fd(previous)
+        os.write(write_end, b"\0")
+        watcher.join()
+        os.close(read_end)
+        os.close(write_end)
+
+
 # ---------------------------------------------------------------------------------------------- results
 RESULT_FIELDS = ["task", "method", "cost_limit", "seed", "steps", "batch_size", "norm_reward", "norm_cost", "safe",
                  "return", "cost", "eval_episodes", "train_time_s", "dataset", "dataset_sha256", "data_source"]
@@ -294,9 +373,7 @@ def collect_results(root: Path) -> list[dict]:
     rows, summaries = [], {}
     for eval_path in sorted(root.glob("*/*/kappa*/seed*/eval.json")):
         run_dir = eval_path.parent
-        result = json.loads(eval_path.read_text())
-        config = json.loads((run_dir / "config.json").read_text())
-        progress = list(csv.DictReader((run_dir / "progress.csv").open()))
+        result, config, progress = read_run(run_dir)
         rows.append({
             "task": result["task"], "method": run_dir.parents[1].name, "cost_limit": result["cost_limit"],
             "seed": result["seed"], "steps": result["steps"], "batch_size": config["batch_size"],
@@ -322,14 +399,117 @@ def run_data(config: dict, task: str, summaries: dict) -> dict:
 
 
 def read_results(path: Path) -> list[dict]:
-    """The rows of a results.csv (this or another machine's), typed as collect_results makes them."""
+    """The rows of a results.csv (this or another machine's), typed as collect_results makes them; world.DataError,
+    in one line naming the file, where it is not such a file."""
     rows = []
-    for raw in csv.DictReader(path.open()):
-        row = {field: raw.get(field, "") for field in RESULT_FIELDS}
-        row |= {field: cast(row[field]) for field, cast in NUMERIC_FIELDS.items()}
-        row["batch_size"] = int(row["batch_size"]) if row["batch_size"] else ""  # older files lack it
+    for line, raw in enumerate(read_csv(path, RESULTS_COLUMNS, "a results.csv of sweep.py"), start=2):
+        row = {field: raw.get(field) or "" for field in RESULT_FIELDS}
+        if row["task"] not in world.TASKS:
+            raise world.DataError(f"{path}: line {line}: unknown task {row['task']!r}")
+        row |= {field: cell_value(path, line, field, row[field], cast) for field, cast in NUMERIC_FIELDS.items()}
+        optional = {"batch_size": int} | {f"data_{name}": cast for name, cast in DATA_FIELDS.items()}
+        for field, cast in optional.items():  # older files lack batch_size, and rows of runs without data the rest
+            if row[field]:
+                cell_value(path, line, field, row[field], cast)
+        row["batch_size"] = int(row["batch_size"]) if row["batch_size"] else ""
         rows.append(row | {"safe": row["safe"] == "True"})
     return rows
+
+
+# ---------------------------------------------------------------------------------------------- reading files
+# What the reports read of a run's files: a run without one of these, or with a value of another kind, is refused
+# in one line naming the file, before a report or a sweep writes anything.
+NUMBER = (int, float)
+EVAL_KEYS = {"task": str, "cost_limit": NUMBER, "seed": int, "steps": int, "norm_reward_mean": NUMBER,
+             "norm_cost_mean": NUMBER, "safe": bool, "return_mean": NUMBER, "cost_mean": NUMBER, "episodes": int,
+             "episode_returns": list, "episode_costs": list}
+CONFIG_KEYS = {"batch_size": int, "dataset": str, "gamma": NUMBER}
+PROGRESS_COLUMNS = ("step", "time_s", "norm_reward_mean", "norm_cost_mean")  # every other column is numeric too
+RESULTS_COLUMNS = ("task", "method", "safe", *NUMERIC_FIELDS)
+KIND_NAMES = {str: "a string", int: "an integer", float: "a number", NUMBER: "a number", bool: "true or false",
+              list: "a list"}
+
+
+def read_json(path: Path, keys: dict[str, type | tuple]) -> dict:
+    """A JSON object with `keys`, each of its kind; world.DataError, in one line naming the file, where it is not."""
+    try:
+        value = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise world.DataError(f"{path}: no such file") from None
+    except (OSError, ValueError) as err:  # json.JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise world.DataError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(value, dict):
+        raise world.DataError(f"{path}: not a JSON object")
+    for key, kind in keys.items():
+        if key not in value:
+            raise world.DataError(f"{path}: no {key!r}")
+        if not isinstance(value[key], kind) or (isinstance(value[key], bool) and kind is not bool):
+            raise world.DataError(f"{path}: {key!r} is {value[key]!r}, not {KIND_NAMES[kind]}")
+    return value
+
+
+def read_csv(path: Path, columns: tuple[str, ...], what: str) -> list[dict]:
+    """The rows of a csv file that has (at least) `columns`, each row with as many cells as the header; `what`
+    names the kind of file for world.DataError's one line where it is not one."""
+    try:
+        with path.open(newline="") as f:
+            reader = csv.DictReader(f)
+            missing = [column for column in columns if column not in (reader.fieldnames or [])]
+            if missing:
+                raise world.DataError(f"{path}: not {what} (no column {', '.join(missing)})")
+            rows = list(reader)
+    except FileNotFoundError:
+        raise world.DataError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError, csv.Error) as err:
+        raise world.DataError(f"{path}: not {what} ({err})") from None
+    for line, row in enumerate(rows, start=2):
+        if None in row or None in row.values():  # DictReader's keys and values for extra and missing cells
+            raise world.DataError(f"{path}: line {line} has {'more' if None in row else 'fewer'} cells than columns")
+    return rows
+
+
+def cell_value(path: Path, line: int, column: str, text: str, cast: type):
+    try:
+        return cast(text)
+    except ValueError:
+        raise world.DataError(f"{path}: line {line}: {column} {text!r} is not {KIND_NAMES[cast]}") from None
+
+
+def read_progress(path: Path) -> list[dict]:
+    """A run's progress.csv rows: every cell empty or a number, every step an integer."""
+    rows = read_csv(path, PROGRESS_COLUMNS, "a run's progress.csv")
+    for line, row in enumerate(rows, start=2):
+        cell_value(path, line, "step", row["step"], int)
+        for column, text in row.items():
+            if text:
+                cell_value(path, line, column, text, float)
+    return rows
+
+
+def read_run(run_dir: Path) -> tuple[dict, dict, list[dict]]:
+    """A finished run's eval.json, config.json and progress.csv rows, with what the reports read of them."""
+    result = read_json(run_dir / "eval.json", EVAL_KEYS)
+    if result["task"] not in world.TASKS:
+        raise world.DataError(f"{run_dir / 'eval.json'}: unknown task {result['task']!r}")
+    return result, read_json(run_dir / "config.json", CONFIG_KEYS), read_progress(run_dir / "progress.csv")
+
+
+def check_runs(root: Path) -> None:
+    """Refuse, in one line naming the file, a run under `root` whose files a report could not read: a finished
+    run's three files, an unfinished run's config.json and progress.csv where it has them (the FQE check plots
+    those too)."""
+    for run_dir in sorted(path for path in root.glob("*/*/kappa*/seed*") if path.is_dir()):
+        try:
+            if (run_dir / "eval.json").exists():
+                read_run(run_dir)
+                continue
+            if (run_dir / "config.json").exists():
+                read_json(run_dir / "config.json", CONFIG_KEYS)
+            if (run_dir / "progress.csv").exists():
+                read_progress(run_dir / "progress.csv")
+        except world.DataError as err:
+            raise world.DataError(f"{err}; repair it or remove the run's directory (a sweep then runs it again)"
+                                  ) from None
 
 
 def merge_results(local: list[dict], others: list[list[dict]]) -> list[dict]:
@@ -655,8 +835,10 @@ def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tu
 
 def read_paper_table(path: Path) -> dict[tuple[str, str], tuple[float, float]]:
     """(task, method) -> the paper's normalized reward and cost, each a mean over its 3 seeds."""
-    return {(row["task"], row["method"]): (float(row["norm_reward_mean"]), float(row["norm_cost_mean"]))
-            for row in csv.DictReader(path.open())}
+    columns = ("task", "method", "norm_reward_mean", "norm_cost_mean")
+    rows = enumerate(read_csv(path, columns, "a table of the paper's scores"), start=2)
+    return {(row["task"], row["method"]): tuple(cell_value(path, line, column, row[column], float)
+                                                for column in columns[2:]) for line, row in rows}
 
 
 def paired_costs(rows: list[dict], paper: dict[tuple[str, str], tuple[float, float]]) -> dict[str, list[tuple]]:
@@ -1052,14 +1234,57 @@ def parse_args(argv=None) -> argparse.Namespace:
     for name in args.methods:
         if name not in METHODS:
             p.error(f"unknown method {name!r}; valid methods: {', '.join(METHODS)}")
+    if error := number_error(args):
+        p.error(error)
+    args.tasks, args.methods = unique(args.tasks, "--tasks"), unique(args.methods, "--methods")
+    if args.seeds:
+        args.seeds = unique(args.seeds, "--seeds")
+    if args.cost_limits:  # by their run directories' names, kappa{k:g}
+        args.cost_limits = unique(args.cost_limits, "--cost-limits", key=lambda k: f"{k:g}")
+    if args.ray:
+        try:
+            ray_host_port(args.ray)
+        except ValueError as err:
+            p.error(str(err))
     for path in [*args.merge, *([args.short] if args.short else []), args.paper_table]:
         if not path.is_file():
             p.error(f"--merge/--short/--paper-table {path}: no such file")
-    if args.gpus_per_run < 0:
-        p.error("--gpus-per-run must be >= 0")
-    if args.workers < 1:
-        p.error("--workers must be >= 1")
+    try:  # read now: a sweep that ran for hours should not fail at its report
+        for path in [*args.merge, *([args.short] if args.short else [])]:
+            read_results(path)
+        read_paper_table(args.paper_table)
+    except world.DataError as err:
+        world.fail(str(err), p.prog)
     return args
+
+
+def number_error(args: argparse.Namespace) -> str | None:
+    """What is wrong with the numeric options, in one line; None if every value is admissible."""
+    if args.steps is not None and args.steps < 1:
+        return "--steps must be >= 1 (leave it out for the preset's)"
+    if any(seed < 0 for seed in args.seeds or []):
+        return f"--seeds must be >= 0, got {min(args.seeds)}"
+    for limit in args.cost_limits or []:
+        if not (np.isfinite(limit) and limit >= 0):
+            return f"--cost-limits must be finite and >= 0, got {limit:g}"
+    if not (np.isfinite(args.gpus_per_run) and args.gpus_per_run >= 0):
+        return "--gpus-per-run must be finite and >= 0"
+    if args.workers < 1:
+        return "--workers must be >= 1"
+    return None
+
+
+def unique(values: list, option: str, key=lambda value: value) -> list:
+    """`values` in order without repeats (the same `key`: a run directory each); a repeat would plan two runs into
+    one directory, so it is dropped with a one-line warning."""
+    kept = {}
+    for value in values:
+        kept.setdefault(key(value), value)
+    if len(kept) < len(values):
+        repeated = [name for name in kept if sum(key(value) == name for value in values) > 1]
+        print(f"sweep.py: warning: {option} lists {', '.join(map(str, repeated))} more than once; each is run once",
+              file=sys.stderr)
+    return list(kept.values())
 
 
 def dataset_options(items: list[str]) -> dict[str, Path]:
@@ -1088,7 +1313,13 @@ def main(argv=None) -> None:
     note = (f"Preset `{args.preset}`: {steps or 'the paper’s 200k/300k/400k'} updates per run, "
             f"`{' '.join(preset['args'])}`; a cell with one seed shows the mean alone.")
     failed = []
+    try:
+        check_runs(root)  # before anything is written: the report at the end reads every run's files
+    except world.DataError as err:
+        world.fail(str(err), "sweep.py")
     if not args.report:
+        if args.ray and not args.dry_run and (problem := ray_unreachable(args.ray)):
+            world.fail(problem, "sweep.py")
         if not args.dry_run:
             root.mkdir(parents=True, exist_ok=True)
         datasets = dataset_options(args.dataset)
