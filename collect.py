@@ -624,10 +624,13 @@ def sigterm_raises():
         signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
-def stopped(stop: BaseException, partial: Path | None) -> BaseException:
+STOPPED = "interrupted; no dataset written"
+
+
+def described_stop(stop: BaseException, partial: Path | None) -> BaseException:
     """The stop (KeyboardInterrupt or world.Terminated) again, with the one line that says what it left."""
     resume = f"; the same command resumes the build from {partial}" if partial and has_checkpoints(partial) else ""
-    return type(stop)(f"interrupted; no dataset written{resume}")
+    return type(stop)(STOPPED + resume)
 
 
 def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_steps: int | None = None,
@@ -654,7 +657,7 @@ def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_st
         with sigterm_raises():
             return run_build(task, cfg, out, source, partial, progress, parallel)
     except (KeyboardInterrupt, world.Terminated) as stop:
-        raise stopped(stop, partial) from None
+        raise described_stop(stop, partial) from None
 
 
 def run_build(task: world.Task, cfg: CollectConfig, out: Path, source: Path | None, partial: Path | None,
@@ -743,13 +746,14 @@ def find_dataset(task_name: str, build: bool = True) -> Path:
     try:
         return build_dataset(task_name, out=path)
     except (KeyboardInterrupt, world.Terminated) as stop:
-        print(f"\n{stop}", file=sys.stderr)
-        raise SystemExit(exit_status(stop)) from None
+        exit_stopped(stop)
 
 
-def exit_status(stop: BaseException) -> int:
-    """The exit status of a process stopped by SIGTERM (143) or Ctrl-C (130), as a shell reports them."""
-    return 143 if isinstance(stop, world.Terminated) else 130
+def exit_stopped(stop: BaseException) -> None:
+    """End the process stopped by Ctrl-C or SIGTERM: the stop's line, and exit status 130 or 143 as a shell gives
+    them. The line ends a progress bar's."""
+    print(f"\n{str(stop) or STOPPED}", file=sys.stderr)  # a stop before the build began has no line of its own
+    raise SystemExit(143 if isinstance(stop, world.Terminated) else 130) from None
 
 
 def grid_defaults(axis: str) -> str:
@@ -829,8 +833,7 @@ def main(argv: list[str] | None = None) -> None:
                              progress=not args.no_progress, reward_range=args.reward_range, source=args.source,
                              cost_bins=args.cost_bins, reward_bins=args.reward_bins, parallel=args.parallel)
     except (KeyboardInterrupt, world.Terminated) as stop:
-        print(f"\n{stop}", file=sys.stderr)
-        raise SystemExit(exit_status(stop)) from None
+        exit_stopped(stop)
     except (RuntimeError, ValueError, OSError, world.DataError) as err:
         print(f"collect.py: error: {err}", file=sys.stderr)
         raise SystemExit(1)

@@ -23,6 +23,7 @@ import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code path
 import argparse
 import contextlib
 import csv
+import io
 import json
 import os
 import signal
@@ -314,7 +315,7 @@ def ray_host_port(address: str) -> tuple[str, int] | None:
 def ray_unreachable(address: str, timeout_s: float = 3.0) -> str | None:
     """Why no Ray cluster can answer at `address`, in one line; None where its port takes a TCP connection within
     `timeout_s`, or where Ray looks the cluster up itself (auto, without RAY_ADDRESS). ray.init itself waits 20 s
-    and more where nothing answers, and on a closed port it waits on without end."""
+    where nothing answers, and more than a minute on a closed port."""
     if address == "auto" and os.environ.get("RAY_ADDRESS"):
         address = os.environ["RAY_ADDRESS"]  # what ray.init would join
     try:
@@ -325,8 +326,10 @@ def ray_unreachable(address: str, timeout_s: float = 3.0) -> str | None:
         return None
     try:
         socket.create_connection(host_port, timeout=timeout_s).close()
-    except OSError as err:  # refused, unreachable, no answer within timeout_s, an unknown host
-        return f"--ray {address}: no Ray cluster answers there ({err.strerror or err or 'no answer'})"
+    except TimeoutError:
+        return f"--ray {address}: no Ray cluster answers there (no answer within {timeout_s:g} s)"
+    except OSError as err:  # refused, unreachable, an unknown host
+        return f"--ray {address}: no Ray cluster answers there ({err.strerror or err})"
     return None
 
 
@@ -367,53 +370,6 @@ DATA_FIELDS = {"episodes": int, "reward_min": float, "reward_max": float, "safe_
 RESULT_FIELDS += [f"data_{name}" for name in DATA_FIELDS]  # the safety table's data columns travel with the rows
 NUMERIC_FIELDS = {"cost_limit": float, "seed": int, "steps": int, "norm_reward": float, "norm_cost": float,
                   "return": float, "cost": float, "eval_episodes": int}
-
-
-def collect_results(root: Path) -> list[dict]:
-    rows, summaries = [], {}
-    for eval_path in sorted(root.glob("*/*/kappa*/seed*/eval.json")):
-        run_dir = eval_path.parent
-        result, config, progress = read_run(run_dir)
-        rows.append({
-            "task": result["task"], "method": run_dir.parents[1].name, "cost_limit": result["cost_limit"],
-            "seed": result["seed"], "steps": result["steps"], "batch_size": config["batch_size"],
-            "norm_reward": result["norm_reward_mean"],
-            "norm_cost": result["norm_cost_mean"], "safe": result["safe"], "return": result["return_mean"],
-            "cost": result["cost_mean"], "eval_episodes": result["episodes"],
-            "train_time_s": float(progress[-1]["time_s"]) if progress else "",
-            "dataset": Path(config["dataset"]).name, "dataset_sha256": config.get("dataset_sha256", ""),
-        })
-        data = run_data(config, result["task"], summaries)
-        rows[-1] |= {"data_source": data.get("source") or describe_data(Path(config["dataset"])),
-                     **{f"data_{name}": data.get(name, "") for name in DATA_FIELDS}}
-    return rows
-
-
-def run_data(config: dict, task: str, summaries: dict) -> dict:
-    """A run's data columns: data_summary of its file (read once per file into `summaries`), or, where the file is
-    not on this machine, what export_runs stored with the copied run ({} if neither)."""
-    key = (config["dataset"], config.get("dataset_sha256"), task)
-    if key not in summaries:
-        summaries[key] = data_summary(Path(config["dataset"]), task)
-    return summaries[key] or config.get("data", {})
-
-
-def read_results(path: Path) -> list[dict]:
-    """The rows of a results.csv (this or another machine's), typed as collect_results makes them; world.DataError,
-    in one line naming the file, where it is not such a file."""
-    rows = []
-    for line, raw in enumerate(read_csv(path, RESULTS_COLUMNS, "a results.csv of sweep.py"), start=2):
-        row = {field: raw.get(field) or "" for field in RESULT_FIELDS}
-        if row["task"] not in world.TASKS:
-            raise world.DataError(f"{path}: line {line}: unknown task {row['task']!r}")
-        row |= {field: cell_value(path, line, field, row[field], cast) for field, cast in NUMERIC_FIELDS.items()}
-        optional = {"batch_size": int} | {f"data_{name}": cast for name, cast in DATA_FIELDS.items()}
-        for field, cast in optional.items():  # older files lack batch_size, and rows of runs without data the rest
-            if row[field]:
-                cell_value(path, line, field, row[field], cast)
-        row["batch_size"] = int(row["batch_size"]) if row["batch_size"] else ""
-        rows.append(row | {"safe": row["safe"] == "True"})
-    return rows
 
 
 # ---------------------------------------------------------------------------------------------- reading files
@@ -510,6 +466,53 @@ def check_runs(root: Path) -> None:
         except world.DataError as err:
             raise world.DataError(f"{err}; repair it or remove the run's directory (a sweep then runs it again)"
                                   ) from None
+
+
+def collect_results(root: Path) -> list[dict]:
+    rows, summaries = [], {}
+    for eval_path in sorted(root.glob("*/*/kappa*/seed*/eval.json")):
+        run_dir = eval_path.parent
+        result, config, progress = read_run(run_dir)
+        rows.append({
+            "task": result["task"], "method": run_dir.parents[1].name, "cost_limit": result["cost_limit"],
+            "seed": result["seed"], "steps": result["steps"], "batch_size": config["batch_size"],
+            "norm_reward": result["norm_reward_mean"],
+            "norm_cost": result["norm_cost_mean"], "safe": result["safe"], "return": result["return_mean"],
+            "cost": result["cost_mean"], "eval_episodes": result["episodes"],
+            "train_time_s": float(progress[-1]["time_s"]) if progress else "",
+            "dataset": Path(config["dataset"]).name, "dataset_sha256": config.get("dataset_sha256", ""),
+        })
+        data = run_data(config, result["task"], summaries)
+        rows[-1] |= {"data_source": data.get("source") or describe_data(Path(config["dataset"])),
+                     **{f"data_{name}": data.get(name, "") for name in DATA_FIELDS}}
+    return rows
+
+
+def run_data(config: dict, task: str, summaries: dict) -> dict:
+    """A run's data columns: data_summary of its file (read once per file into `summaries`), or, where the file is
+    not on this machine, what export_runs stored with the copied run ({} if neither)."""
+    key = (config["dataset"], config.get("dataset_sha256"), task)
+    if key not in summaries:
+        summaries[key] = data_summary(Path(config["dataset"]), task)
+    return summaries[key] or config.get("data", {})
+
+
+def read_results(path: Path) -> list[dict]:
+    """The rows of a results.csv (this or another machine's), typed as collect_results makes them; world.DataError,
+    in one line naming the file, where it is not such a file."""
+    rows = []
+    for line, raw in enumerate(read_csv(path, RESULTS_COLUMNS, "a results.csv of sweep.py"), start=2):
+        row = {field: raw.get(field) or "" for field in RESULT_FIELDS}
+        if row["task"] not in world.TASKS:
+            raise world.DataError(f"{path}: line {line}: unknown task {row['task']!r}")
+        row |= {field: cell_value(path, line, field, row[field], cast) for field, cast in NUMERIC_FIELDS.items()}
+        optional = {"batch_size": int} | {f"data_{name}": cast for name, cast in DATA_FIELDS.items()}
+        for field, cast in optional.items():  # older files lack batch_size, and rows of runs without data the rest
+            if row[field]:
+                cell_value(path, line, field, row[field], cast)
+        row["batch_size"] = int(row["batch_size"]) if row["batch_size"] else ""
+        rows.append(row | {"safe": row["safe"] == "True"})
+    return rows
 
 
 def merge_results(local: list[dict], others: list[list[dict]]) -> list[dict]:
@@ -703,25 +706,35 @@ def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: P
     verdicts beside them."""
     local = collect_results(root)
     rows = merge_results(local, [read_results(path) for path in merge])
-    with (root / "results.csv").open("w", newline="") as f:
-        writer = csv.DictWriter(f, RESULT_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    (root / "table.md").write_text(results_table(rows, preset_note))
-    (root / "safety.md").write_text(safety_table(rows, task_data_summaries(rows)))
+    write_report(root / "results.csv", results_csv(rows))
+    write_report(root / "table.md", results_table(rows, preset_note))
+    write_report(root / "safety.md", safety_table(rows, task_data_summaries(rows)))
     if short is not None:
         unsafe_evals = {(task, method): unsafe_evaluations(root, task, method)
                         for task in world.TASKS for method in ("CARL", *BUDGET_METHODS)}
-        (root / "budget.md").write_text(budget_table(rows, read_results(short), unsafe_evals))
+        write_report(root / "budget.md", budget_table(rows, read_results(short), unsafe_evals))
     if paper is not None:
         paper_values = read_paper_table(paper)
-        (root / "paper.md").write_text(paper_table(rows, paper_values))
+        write_report(root / "paper.md", paper_table(rows, paper_values))
         plot_paper_costs(root, rows, paper_values)
     plot_all(root, local)
     plot_scores(root, rows)
     for method in ("CARL", *BUDGET_METHODS):
         plot_cost_over_training(root, method)
     return rows
+
+
+def results_csv(rows: list[dict]) -> str:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, RESULT_FIELDS)
+    writer.writeheader()
+    writer.writerows(rows)
+    return text.getvalue()
+
+
+def write_report(path: Path, text: str) -> None:
+    """A report's file, written atomically: a report stopped half-way leaves the earlier file whole."""
+    world.write_atomic(path, lambda tmp: tmp.write_text(text, newline=""))
 
 
 # ---------------------------------------------------------------------------------------------- plots
