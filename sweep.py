@@ -1306,7 +1306,9 @@ def dataset_options(items: list[str]) -> dict[str, Path]:
     for item in items:
         task, _, path = item.partition("=")
         if task not in world.TASKS or not path:
-            world.fail(f"--dataset wants TASK=PATH with a valid task, got {item!r}")
+            world.fail(f"--dataset wants TASK=PATH with a valid task, got {item!r}", "sweep.py")
+        if not Path(path).is_file():  # else every run of the task would fail on it
+            world.fail(f"--dataset {item}: no such file", "sweep.py")
         datasets[task] = Path(path)
     return datasets
 
@@ -1331,11 +1333,11 @@ def main(argv=None) -> None:
     except world.DataError as err:
         world.fail(str(err), "sweep.py")
     if not args.report:
+        datasets = dataset_options(args.dataset)
         if args.ray and not args.dry_run and (problem := ray_unreachable(args.ray)):
             world.fail(problem, "sweep.py")
         if not args.dry_run:
             root.mkdir(parents=True, exist_ok=True)
-        datasets = dataset_options(args.dataset)
         specs = sweep_specs(args.tasks, args.methods, seeds, args.cost_limits)
         to_run = [s for s in specs if not finished(s.directory(root), steps or world.TASKS[s.task].default_steps)]
         # Only tasks with runs to do and no --dataset look their data up (a new machine need not rebuild a finished

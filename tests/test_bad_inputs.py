@@ -227,6 +227,8 @@ def no_work(monkeypatch):
     (["--workers", "0"], "--workers must be >= 1"),
     (["--ray", "head-node"], "--ray wants auto, HOST:PORT or ray://HOST:PORT"),
     (["--ray", "127.0.0.1:port"], "--ray wants auto, HOST:PORT or ray://HOST:PORT"),
+    (["--dataset", "CarRun=/no/such.hdf5"], "--dataset CarRun=/no/such.hdf5: no such file"),
+    (["--dataset", "CarWalk=data.hdf5"], "--dataset wants TASK=PATH with a valid task, got 'CarWalk=data.hdf5'"),
 ])
 def test_a_bad_sweep_option_is_one_line_and_starts_nothing(argv, problem, tmp_path, no_work, capsys):
     with pytest.raises(SystemExit) as stop:
