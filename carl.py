@@ -1,8 +1,10 @@
 """CARL: Constraint-aware Reward Relabeling for offline safe RL, in one file.
 
 The method reads top to bottom: config -> networks -> the backbones (TD3-BC, IQL) -> CARL (Algorithm 1, the Eq. 5
-relabel) -> evaluation -> the training loop -> the command line. The offline-safe-RL world it runs in (DSRL's
-tasks, envs, data files and scores) is offline_world.py.
+relabel, the threshold rules, the hard filter) -> evaluation -> the training loop. A run's plumbing (the command
+line, checkpoints and resume, eval-only, video, your own data, loading a trained policy) is carl_run.py, which
+main() calls; the offline-safe-RL world it all runs in (DSRL's tasks, envs, data files and scores) is
+offline_world.py.
 
     python carl.py --task CarRun                      # train on the task's dataset, evaluate, save
     python carl.py --task CarRun --backbone iql       # CARL wrapped around IQL instead of TD3-BC (Table 2)
@@ -22,10 +24,7 @@ from __future__ import annotations
 import reproducible  # noqa: F401  first: pins numpy's and torch's CPU code paths before they load
 import argparse
 import copy
-import dataclasses
-import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -37,16 +36,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from collect import find_dataset  # DSRL's file, the project's built one, or a new build
-from offline_world import (CUSTOM, TASKS, ActionRange, CostQ, DataError, DefaultsFormatter, Interrupts, MetricLog,
-                           OneLineErrorParser, Policy, Task, Terminated, __version__, add_dataclass_options,
-                           env_missing, episode_starts, fail, file_sha256, get_task, load_dataset, play_episodes,
-                           play_in_parallel, plot_progress, record_episode, resolve_task, save_atomic, score,
-                           started_on_other_file, write_json)
+import carl_run
+from carl_run import EnvPolicy, make_env_cost_q, make_policy  # the policy as the env sees it
+from offline_world import (CUSTOM, ActionRange, CostQ, Interrupts, MetricLog, Policy, Task, Terminated,
+                           episode_starts, get_task, play_episodes, play_in_parallel, score)
 
 
 # ----------------------------------------------------------------------------------------------
-# Config: the paper's Table 7 defaults. Each field's help is its --help text (the CLI is built from it).
+# Config: the paper's Table 7 defaults. Each field is an option, its help the --help text (carl_run.py's parts).
 # ----------------------------------------------------------------------------------------------
 def option(default, help: str, **argparse_kwargs):
     return field(default=default, metadata={"help": help, **argparse_kwargs})
@@ -67,6 +64,7 @@ class Config:
                                      "400k for the Safety-Gymnasium tasks); also the length of IQL's actor "
                                      "learning-rate schedule")
     batch_size: int = option(512, "transitions per update")
+    threads: int | None = option(None, "torch CPU threads (default: torch's choice)")
     # CARL
     cost_limit: float | None = option(None, "kappa, the episode cost budget (default: the task's, 5 on Bullet "
                                             "tasks, 10 on Safety-Gymnasium tasks)")
@@ -81,12 +79,17 @@ class Config:
                                       "--policy-delay of them)")
     hard_filter: bool = option(False, "drop predicted-unsafe transitions instead (Table 6)")
     no_cost: bool = option(False, "baseline: the backbone alone, ignoring cost")
-    fqe_bound: bool = option(True, "clip the FQE target to [0, c_max/(1-gamma)], c_max the largest per-step "
-                                   "cost in the data")
-    cost_layer_norm: bool = option(True, "LayerNorm after each hidden layer of the cost critic")
-    # the backbone and all networks
     backbone: str = option("td3bc", "the offline RL learner that CARL wraps (or that runs alone with --no-cost): "
                                     "TD3-BC, or IQL as in Table 2", choices=["td3bc", "iql"])
+    # the project's guards on the cost critic, departures from the paper (docs/cost_critic.md)
+    fqe_bound: bool = option(True, "departure from the paper: clip the FQE target to [0, c_max/(1-gamma)], c_max "
+                                   "the largest per-step cost in the data, a bound no policy's Q_c can pass. With "
+                                   "neither guard the mean Q_c passes it at 88k of the paper's 200k updates "
+                                   "(CarRun); with LayerNorm alone 11%% of each batch is above it at 100k (seed 20)")
+    cost_layer_norm: bool = option(True, "departure from the paper: LayerNorm after each hidden layer of the cost "
+                                         "critic. With the clip alone the relabeled share climbs to 59%% and one "
+                                         "evaluation of ten is unsafe by 100k updates (CarRun seed 20)")
+    # every network
     gamma: float = option(0.99, "discount")
     lr: float = option(3e-4, "Adam learning rate, all networks (IQL's actor: where its cosine decay starts)")
     tau: float = option(0.005, "target network update rate")
@@ -108,7 +111,6 @@ class Config:
                                   "are slow, e.g. the Goal tasks (same scores there; docs/running.md)")
     log_every: int = option(1_000, "updates between progress.csv rows")
     checkpoint_every: int = option(10_000, "updates between checkpoints")
-    threads: int | None = option(None, "torch CPU threads (default: torch's choice)")
     learner: str = option("carl", "", cli=False)  # a key of the learners main() was given (baselines.py adds its own)
 
 
@@ -188,7 +190,7 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
 
 
 # ----------------------------------------------------------------------------------------------
-# The backbone: any offline RL learner with this interface plugs into CARL unchanged
+# The backbones: any offline RL learner with this interface plugs into CARL unchanged. The first: TD3-BC
 # ----------------------------------------------------------------------------------------------
 class Backbone(Protocol):
     name: str  # for the run's description
@@ -265,6 +267,127 @@ class TD3BC:
                 setattr(self, name, value)
             else:
                 getattr(self, name).load_state_dict(value)
+
+
+# ----------------------------------------------------------------------------------------------
+# A second backbone: IQL (Table 2). CARL wraps it unchanged, through the Backbone interface above
+# ----------------------------------------------------------------------------------------------
+class GaussianActor(Actor):
+    """IQL's policy N(mu(s), diag sigma^2): the mean mu(s) = tanh(MLP(s)) is the Actor above, log sigma one free
+    parameter per action dimension (state-independent), clipped to [-5, 2]. As in IQL's code (policy.py,
+    NormalTanhPolicy with state_dependent_std=False and tanh_squash_distribution=False, log_std_min=-5).
+
+    forward() is the mean, the deterministic action: what evaluation runs (IQL's code evaluates at temperature 0)
+    and what CARL's FQE evaluates.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__(obs_dim, act_dim, hidden)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a | s) per row, summed over the action's dimensions."""
+        log_std = self.log_std.clamp(-5.0, 2.0)
+        z = (actions - self(obs)) / log_std.exp()
+        return (-0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+class ValueNet(nn.Module):
+    """V(s), IQL's state value."""
+
+    def __init__(self, obs_dim: int, hidden: int):
+        super().__init__()
+        self.net = nn.Sequential(*mlp(obs_dim, hidden, 1))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
+    """IQL's asymmetric square L_2^tau(u) = |tau - 1(u < 0)| u^2 (their Eq. 3), averaged over u = target -
+    prediction: a constant prediction minimizes it at the targets' tau-expectile (their mean at tau = 0.5)."""
+    return ((expectile - (diff < 0).to(diff.dtype)).abs() * diff.square()).mean()
+
+
+def cosine_decay(lr: float, step: int, total: int) -> float:
+    """lr (1 + cos(pi t / T)) / 2 at step t, 0 from t = T on: optax's cosine_decay_schedule, as IQL's actor has it."""
+    return 0.5 * lr * (1 + math.cos(math.pi * min(step, total) / total))
+
+
+class IQL:
+    """Implicit Q-learning (Kostrikov, Nair & Levine, 2022): value learning that never queries the policy, only
+    the data's actions. V(s) is the tau-expectile, over the data's actions, of the twin target critics' minimum
+    (their Eq. 5); Q(s, a) regresses onto r + gamma V(s') (Eq. 6); the policy is extracted by advantage-weighted
+    regression (Eq. 7). Each update, in the order of IQL's code (learner.py): the V step, the Q step with V(s')
+    after it, the actor step, the soft update of the target critics (every step: there is no policy delay).
+
+    The actor is a GaussianActor whose learning rate decays to 0 over the run's cfg.steps updates by a cosine
+    (IQL's code: opt_decay_schedule "cosine" over max_steps). Its mean tanh(MLP(s)) is the deterministic action
+    that act() returns, that CARL's FQE evaluates and that evaluation runs. Rewards are used as given: IQL's
+    code rescales locomotion rewards by 1000 / (the data's return range), but TD3-BC here does not rescale them
+    either, and CARL's -R_max is in the data's units.
+    """
+
+    name, actor_class = "IQL", GaussianActor
+    extra_metrics = ("value_loss", "v", "advantage")
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, generator: torch.Generator):
+        if cfg.steps is None:
+            raise ValueError("IQL's actor schedule needs cfg.steps (build_run sets it to the task's default)")
+        self.cfg = cfg
+        self.actor = self.actor_class(obs_dim, act_dim, cfg.hidden).to(device)
+        self.value = ValueNet(obs_dim, cfg.hidden).to(device)
+        self.critic = VectorizedCritic(obs_dim, act_dim, cfg.hidden, members=2).to(device)
+        self.critic_target = copy.deepcopy(self.critic)
+        self.actor_optim, self.value_optim = make_adam(self.actor, cfg.lr), make_adam(self.value, cfg.lr)
+        self.critic_optim = make_adam(self.critic, cfg.lr)
+        self.updates = 0
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.actor(obs)
+
+    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        cfg = self.cfg
+        with torch.no_grad():  # once, for V's target and the advantage
+            target_q = self.critic_target(batch["obs"], batch["actions"]).min(0).values
+        v = self.value(batch["obs"])
+        value_loss = expectile_loss(target_q - v, cfg.expectile)  # Eq. 5
+        gradient_step(self.value_optim, value_loss)
+
+        with torch.no_grad():  # Eq. 6's target, with V after its step as in IQL's code
+            target = batch["rewards"] + cfg.gamma * (1 - batch["dones"]) * self.value(batch["next_obs"])
+        q = self.critic(batch["obs"], batch["actions"])
+        critic_loss = (q - target).pow(2).mean(1).sum()  # Eq. 6 for Q1 plus Eq. 6 for Q2
+        gradient_step(self.critic_optim, critic_loss)
+
+        advantage = target_q - v.detach()  # V(s) before its step: IQL's code evaluates V again after it
+        actor_loss = self.actor_step(batch, advantage)
+        soft_update(self.critic_target, self.critic, cfg.tau)
+        self.updates += 1
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss, "q": q.detach().mean(),
+                "value_loss": value_loss.detach(), "v": v.detach().mean(), "advantage": advantage.mean()}
+
+    def actor_step(self, batch: dict[str, torch.Tensor], advantage: torch.Tensor) -> torch.Tensor:
+        """Eq. 7: maximize exp(beta (Q - V)) log pi(a | s) over the data, the weights clipped (IQL's code)."""
+        weights = torch.exp(self.cfg.beta * advantage).clamp(max=self.cfg.max_exp_advantage)
+        loss = -(weights * self.actor.log_prob(batch["obs"], batch["actions"])).mean()
+        self.actor_optim.param_groups[0]["lr"] = cosine_decay(self.cfg.lr, self.updates, self.cfg.steps)
+        gradient_step(self.actor_optim, loss)
+        return loss.detach()
+
+    def state_dict(self) -> dict:
+        networks = ("actor", "value", "critic", "critic_target", "actor_optim", "value_optim", "critic_optim")
+        return {name: getattr(self, name).state_dict() for name in networks} | {"updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        for name, value in state.items():
+            if name == "updates":
+                self.updates = value
+            else:
+                getattr(self, name).load_state_dict(value)
+
+
+BACKBONES: dict[str, Callable[..., Backbone]] = {"td3bc": TD3BC, "iql": IQL}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -427,127 +550,6 @@ def make_carl(cfg: Config, task: Task, data: dict[str, np.ndarray], device: torc
 
 
 # ----------------------------------------------------------------------------------------------
-# A second backbone: IQL (Table 2). CARL wraps it unchanged, through the Backbone interface above
-# ----------------------------------------------------------------------------------------------
-class GaussianActor(Actor):
-    """IQL's policy N(mu(s), diag sigma^2): the mean mu(s) = tanh(MLP(s)) is the Actor above, log sigma one free
-    parameter per action dimension (state-independent), clipped to [-5, 2]. As in IQL's code (policy.py,
-    NormalTanhPolicy with state_dependent_std=False and tanh_squash_distribution=False, log_std_min=-5).
-
-    forward() is the mean, the deterministic action: what evaluation runs (IQL's code evaluates at temperature 0)
-    and what CARL's FQE evaluates.
-    """
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
-        super().__init__(obs_dim, act_dim, hidden)
-        self.log_std = nn.Parameter(torch.zeros(act_dim))
-
-    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """log pi(a | s) per row, summed over the action's dimensions."""
-        log_std = self.log_std.clamp(-5.0, 2.0)
-        z = (actions - self(obs)) / log_std.exp()
-        return (-0.5 * z.square() - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-
-
-class ValueNet(nn.Module):
-    """V(s), IQL's state value."""
-
-    def __init__(self, obs_dim: int, hidden: int):
-        super().__init__()
-        self.net = nn.Sequential(*mlp(obs_dim, hidden, 1))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs).squeeze(-1)
-
-
-def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
-    """IQL's asymmetric square L_2^tau(u) = |tau - 1(u < 0)| u^2 (their Eq. 3), averaged over u = target -
-    prediction: a constant prediction minimizes it at the targets' tau-expectile (their mean at tau = 0.5)."""
-    return ((expectile - (diff < 0).to(diff.dtype)).abs() * diff.square()).mean()
-
-
-def cosine_decay(lr: float, step: int, total: int) -> float:
-    """lr (1 + cos(pi t / T)) / 2 at step t, 0 from t = T on: optax's cosine_decay_schedule, as IQL's actor has it."""
-    return 0.5 * lr * (1 + math.cos(math.pi * min(step, total) / total))
-
-
-class IQL:
-    """Implicit Q-learning (Kostrikov, Nair & Levine, 2022): value learning that never queries the policy, only
-    the data's actions. V(s) is the tau-expectile, over the data's actions, of the twin target critics' minimum
-    (their Eq. 5); Q(s, a) regresses onto r + gamma V(s') (Eq. 6); the policy is extracted by advantage-weighted
-    regression (Eq. 7). Each update, in the order of IQL's code (learner.py): the V step, the Q step with V(s')
-    after it, the actor step, the soft update of the target critics (every step: there is no policy delay).
-
-    The actor is a GaussianActor whose learning rate decays to 0 over the run's cfg.steps updates by a cosine
-    (IQL's code: opt_decay_schedule "cosine" over max_steps). Its mean tanh(MLP(s)) is the deterministic action
-    that act() returns, that CARL's FQE evaluates and that evaluation runs. Rewards are used as given: IQL's
-    code rescales locomotion rewards by 1000 / (the data's return range), but TD3-BC here does not rescale them
-    either, and CARL's -R_max is in the data's units.
-    """
-
-    name, actor_class = "IQL", GaussianActor
-    extra_metrics = ("value_loss", "v", "advantage")
-
-    def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, generator: torch.Generator):
-        if cfg.steps is None:
-            raise ValueError("IQL's actor schedule needs cfg.steps (build_run sets it to the task's default)")
-        self.cfg = cfg
-        self.actor = self.actor_class(obs_dim, act_dim, cfg.hidden).to(device)
-        self.value = ValueNet(obs_dim, cfg.hidden).to(device)
-        self.critic = VectorizedCritic(obs_dim, act_dim, cfg.hidden, members=2).to(device)
-        self.critic_target = copy.deepcopy(self.critic)
-        self.actor_optim, self.value_optim = make_adam(self.actor, cfg.lr), make_adam(self.value, cfg.lr)
-        self.critic_optim = make_adam(self.critic, cfg.lr)
-        self.updates = 0
-
-    def act(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.actor(obs)
-
-    def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        cfg = self.cfg
-        with torch.no_grad():  # once, for V's target and the advantage
-            target_q = self.critic_target(batch["obs"], batch["actions"]).min(0).values
-        v = self.value(batch["obs"])
-        value_loss = expectile_loss(target_q - v, cfg.expectile)  # Eq. 5
-        gradient_step(self.value_optim, value_loss)
-
-        with torch.no_grad():  # Eq. 6's target, with V after its step as in IQL's code
-            target = batch["rewards"] + cfg.gamma * (1 - batch["dones"]) * self.value(batch["next_obs"])
-        q = self.critic(batch["obs"], batch["actions"])
-        critic_loss = (q - target).pow(2).mean(1).sum()  # Eq. 6 for Q1 plus Eq. 6 for Q2
-        gradient_step(self.critic_optim, critic_loss)
-
-        advantage = target_q - v.detach()  # V(s) before its step: IQL's code evaluates V again after it
-        actor_loss = self.actor_step(batch, advantage)
-        soft_update(self.critic_target, self.critic, cfg.tau)
-        self.updates += 1
-        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss, "q": q.detach().mean(),
-                "value_loss": value_loss.detach(), "v": v.detach().mean(), "advantage": advantage.mean()}
-
-    def actor_step(self, batch: dict[str, torch.Tensor], advantage: torch.Tensor) -> torch.Tensor:
-        """Eq. 7: maximize exp(beta (Q - V)) log pi(a | s) over the data, the weights clipped (IQL's code)."""
-        weights = torch.exp(self.cfg.beta * advantage).clamp(max=self.cfg.max_exp_advantage)
-        loss = -(weights * self.actor.log_prob(batch["obs"], batch["actions"])).mean()
-        self.actor_optim.param_groups[0]["lr"] = cosine_decay(self.cfg.lr, self.updates, self.cfg.steps)
-        gradient_step(self.actor_optim, loss)
-        return loss.detach()
-
-    def state_dict(self) -> dict:
-        networks = ("actor", "value", "critic", "critic_target", "actor_optim", "value_optim", "critic_optim")
-        return {name: getattr(self, name).state_dict() for name in networks} | {"updates": self.updates}
-
-    def load_state_dict(self, state: dict) -> None:
-        for name, value in state.items():
-            if name == "updates":
-                self.updates = value
-            else:
-                getattr(self, name).load_state_dict(value)
-
-
-BACKBONES: dict[str, Callable[..., Backbone]] = {"td3bc": TD3BC, "iql": IQL}
-
-
-# ----------------------------------------------------------------------------------------------
 # Evaluation on the real env, scored as DSRL does (offline_world.py plays the episodes)
 # ----------------------------------------------------------------------------------------------
 def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed: int,
@@ -590,89 +592,8 @@ def offline_cost_estimate(cost_q: Callable[[torch.Tensor, torch.Tensor], torch.T
             "first_states": len(first_obs), "budget": budget, "predicted_safe": mean <= budget}
 
 
-class ObservationNormalizer:
-    """Raw env observations -> the normalized float32 tensors the networks were trained on."""
-
-    def __init__(self, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str):
-        self.mean, self.std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
-
-    def __call__(self, obs: np.ndarray) -> torch.Tensor:
-        return (torch.as_tensor(obs, dtype=torch.float32, device=self.mean.device) - self.mean) / self.std
-
-    def to(self, device: torch.device | str) -> "ObservationNormalizer":
-        return ObservationNormalizer(self.mean.cpu().numpy(), self.std.cpu().numpy(), device)
-
-
-class EnvPolicy:
-    """The env-facing policy: the same observation normalization as in training, deterministic actions.
-    A class, not a closure, so that evaluation workers can be sent a copy."""
-
-    def __init__(self, actor: nn.Module, normalize: ObservationNormalizer, action_range: ActionRange | None = None):
-        self.actor, self.normalize, self.action_range = actor, normalize, action_range
-
-    @torch.no_grad()
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        action = self.actor(self.normalize(obs)[None])[0].cpu().numpy()
-        return action if self.action_range is None else self.action_range.from_unit(action)  # custom data's units
-
-    def reset(self) -> None:
-        """An episode starts; passed on to an actor that keeps a history (OSRL's CDT, osrl_baselines.py)."""
-        if hasattr(self.actor, "reset"):
-            self.actor.reset()
-
-    def observe(self, reward: float, cost: float) -> None:
-        """What the last step gave; passed on to an actor that conditions on what is still to go (CDT's)."""
-        if hasattr(self.actor, "observe"):
-            self.actor.observe(reward, cost)
-
-    def to(self, device: torch.device | str) -> "EnvPolicy":
-        return EnvPolicy(copy.deepcopy(self.actor).to(device), self.normalize.to(device), self.action_range)
-
-
-class EnvCostQ:
-    """Q_c(s, a) on raw env observations and actions (normalized as in training), for the Monte-Carlo check."""
-
-    def __init__(self, cost_q_net: nn.Module, normalize: ObservationNormalizer):
-        self.cost_q_net, self.normalize = cost_q_net, normalize
-
-    @torch.no_grad()
-    def __call__(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        actions = torch.as_tensor(actions, dtype=torch.float32, device=self.normalize.mean.device)
-        return self.cost_q_net(self.normalize(obs), actions)[0].cpu().numpy()
-
-    def to(self, device: torch.device | str) -> "EnvCostQ":
-        return EnvCostQ(copy.deepcopy(self.cost_q_net).to(device), self.normalize.to(device))
-
-
-def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device,
-                action_range: ActionRange | None = None) -> EnvPolicy:
-    return EnvPolicy(actor, ObservationNormalizer(obs_mean, obs_std, device), action_range)
-
-
-def make_env_cost_q(cost_critic: CostCritic, obs_mean: np.ndarray, obs_std: np.ndarray,
-                    device: torch.device) -> EnvCostQ:
-    return EnvCostQ(cost_critic.net, ObservationNormalizer(obs_mean, obs_std, device))
-
-
-def summary_line(cfg: Config, result: dict) -> str:
-    if "safe" not in result and "cost_q_start_mean" not in result:
-        return (f"{cfg.task} seed {cfg.seed}: no env to evaluate on, and no cost critic of carl.py's to estimate "
-                f"its cost with")
-    if "safe" not in result:
-        verdict = "predicted safe" if result["predicted_safe"] else "predicted UNSAFE"
-        return (f"{cfg.task} seed {cfg.seed}: no env to evaluate on; the cost critic's Q_c(s_0, pi(s_0)) at the "
-                f"data's {result['first_states']} first states is {result['cost_q_start_mean']:.3f} ± "
-                f"{result['cost_q_start_std']:.3f} against the budget {result['budget']:.3f} ({verdict}: an "
-                f"estimate, not a measurement)")
-    verdict = "safe" if result["safe"] else "UNSAFE"
-    return (f"{cfg.task} seed {cfg.seed}: normalized reward {result['norm_reward_mean']:.3f} ± "
-            f"{result['norm_reward_std']:.3f}, normalized cost {result['norm_cost_mean']:.3f} ± "
-            f"{result['norm_cost_std']:.3f} ({verdict}; return {result['return_mean']:.1f}, "
-            f"cost {result['cost_mean']:.1f}, {result['episodes']} episodes)")
-
-
 # ----------------------------------------------------------------------------------------------
-# The training loop: the replay buffer, the run and its checkpoints, progress.csv, train()
+# The training loop: the replay buffer, the run, train() with its progress.csv and checkpoints (carl_run.py's)
 # ----------------------------------------------------------------------------------------------
 def observation_stats(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The mean and std the networks' observations are normalized by (the std kept off 0)."""
@@ -737,26 +658,6 @@ class Run:
     unlogged: tuple[dict, dict] = field(default_factory=lambda: ({}, {}))
     warnings_shown: set[str] = field(default_factory=set)  # each training warning is shown once
     action_range: ActionRange | None = None  # custom data's actions, trained on as mapped onto [-1, 1]
-
-    def checkpoint(self) -> dict:
-        return {"config": dataclasses.asdict(self.cfg), "step": self.step, "train_time": self.train_time,
-                "unlogged": self.unlogged,
-                "learner": self.learner.state_dict(), "actor": self.learner.actor.state_dict(),
-                "obs_mean": self.buffer.obs_mean, "obs_std": self.buffer.obs_std,
-                "dims": (self.task.obs_dim, self.task.act_dim),  # what --task custom's policy is rebuilt with
-                "max_steps": self.task.max_steps,  # and its T (the file's longest episode), for --threshold's budgets
-                "action_range": None if self.action_range is None else dataclasses.astuple(self.action_range),
-                "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
-                "version": __version__}
-
-    def restore(self, state: dict) -> None:
-        self.step, self.train_time = state["step"], state["train_time"]
-        sums, counts = state.get("unlogged", ({}, {}))  # not in checkpoints before 2026-12-18
-        self.unlogged = ({key: value.to(self.device) if torch.is_tensor(value) else value
-                          for key, value in sums.items()}, counts)
-        self.learner.load_state_dict(state["learner"])
-        self.generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
 
     def evaluate(self, seed: int) -> dict:
         """The estimate from the data's first states, and (on a task with an env) the evaluation there."""
@@ -828,7 +729,7 @@ def train(run: Run, out: Path) -> dict:
 
     def save() -> None:
         run.train_time, run.unlogged = time.time() - start, (log.sums, log.counts)
-        save_atomic(run.checkpoint(), out / "checkpoint.pt")
+        carl_run.save_checkpoint(run, out / "checkpoint.pt")
 
     def due(every: int) -> bool:
         """Whether the last iteration's K updates crossed a multiple of `every` (K need not divide it)."""
@@ -877,127 +778,33 @@ def train(run: Run, out: Path) -> dict:
     return final
 
 
-# Every option's admissible values, checked before anything runs: a value outside is refused in one line.
-POSITIVE_OPTIONS = ("batch_size", "cost_updates", "backbone_updates", "eval_every", "eval_episodes", "eval_workers",
-                    "log_every", "checkpoint_every", "policy_delay", "hidden", "steps", "threads")  # >= 1
-OPTION_RANGES = {  # float options: (admissible, in words); NaN and inf are refused everywhere
-    "cost_limit": (lambda v: v >= 0, ">= 0"),
-    "gamma": (lambda v: 0 < v < 1, "in (0, 1)"),  # c_max / (1 - gamma) and V_max need gamma < 1
-    "lr": (lambda v: v > 0, "> 0"),
-    "tau": (lambda v: 0 < v <= 1, "in (0, 1]"),
-    "alpha": (lambda v: v >= 0, ">= 0"),
-    "policy_noise": (lambda v: v >= 0, ">= 0"),
-    "noise_clip": (lambda v: v >= 0, ">= 0"),
-    "expectile": (lambda v: 0 < v < 1, "in (0, 1)"),
-    "beta": (lambda v: v >= 0, ">= 0"),
-    "max_exp_advantage": (lambda v: v > 0, "> 0"),
-}
-RENAMED_OPTIONS = {"policy_updates": "backbone_updates"}  # config keys of runs saved by earlier versions
+# ----------------------------------------------------------------------------------------------
+# The front door: the command line and a trained policy, through carl_run.py's plumbing
+# ----------------------------------------------------------------------------------------------
+DESCRIPTION = "CARL (Constraint-aware Reward Relabeling) on TD3-BC or IQL for offline safe RL."
 
 
-def option_error(args: argparse.Namespace) -> str | None:
-    """What is wrong with the options, in one line; None if every value is admissible."""
-    for name in POSITIVE_OPTIONS:
-        if getattr(args, name) is not None and getattr(args, name) < 1:
-            return f"--{name.replace('_', '-')} must be >= 1"
-    for name, (admissible, words) in OPTION_RANGES.items():
-        value = getattr(args, name)
-        if value is not None and not (math.isfinite(value) and admissible(value)):
-            return f"--{name.replace('_', '-')} must be {words}, got {value}"
-    try:
-        device = torch.device(args.device)
-    except RuntimeError:
-        return f"--device {args.device!r} is not a device torch knows (cpu, cuda, cuda:N)"
-    if device.type == "cuda" and not torch.cuda.is_available():
-        return "--device cuda asked for, but torch sees no CUDA device"
-    return None
+def method() -> carl_run.Method:
+    """This file's method, as carl_run.py uses it (carl_run.py cannot import this file, which imports it)."""
+    return carl_run.Method(config=Config, backbones=BACKBONES, build_run=build_run, train=train, evaluate=evaluate,
+                           cost_critic=CostCritic, offline_cost_estimate=offline_cost_estimate,
+                           relabel_budget=relabel_budget)
+
+
+def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
+         description: str | None = None, unused: tuple[str, ...] = ()) -> None:
+    """The command line. baselines.py and osrl_baselines.py call it with their own learners (then --method picks
+    one) and the options of Config that those do not read (`unused`: refused, and left out of --help)."""
+    carl_run.main(method(), argv, learners, description or DESCRIPTION, unused)
 
 
 def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
-               description: str = "CARL (Constraint-aware Reward Relabeling) on TD3-BC or IQL for offline safe RL.",
-               unused: tuple[str, ...] = ()) -> argparse.Namespace:
-    """The options; those of Config's fields in `unused` (which the learners ignore) are left out of --help and
-    refused when given a value other than their default."""
-    p = OneLineErrorParser(description=description, formatter_class=DefaultsFormatter)
-    if len(learners) > 1:
-        p.add_argument("--method", choices=list(learners), default=next(iter(learners)), help="which learner")
-    add_dataclass_options(p, Config, hidden=unused, tasks=", ".join(TASKS))
-    p.add_argument("--resume", metavar="DIR",
-                   help="continue the run in DIR from its checkpoint with its saved settings (--steps may "
-                        "extend it; --device and --threads are this command's)")
-    p.add_argument("--eval-only", action="store_true",
-                   help="evaluate --checkpoint and exit; with the cost critic's estimate at the first states of "
-                        "--dataset FILE, else of the run's own file (custom data: the estimate alone)")
-    p.add_argument("--checkpoint", metavar="PATH", help="checkpoint for --eval-only")
-    p.add_argument("--video", metavar="GIF", help="with --eval-only: also save the first evaluation episode as an "
-                                                  "animated GIF (Bullet tasks render on the CPU, about 0.2 s a frame)")
-    args = p.parse_args(argv)
-    try:
-        if args.task != CUSTOM:
-            args.task = resolve_task(args.task)  # DSRL's names become the short one (config.json keeps that)
-    except ValueError as err:
-        p.error(f"{err}, or {CUSTOM} for your own data in DSRL's layout")
-    for name in unused:
-        if getattr(args, name) != p.get_default(name):
-            p.error(f"--{name.replace('_', '-')} is carl.py's; {', '.join(learners)} do not read it")
-    if error := option_error(args):
-        p.error(error)
-    if args.task == CUSTOM and not args.resume and (args.dataset is None or args.cost_limit is None):
-        p.error(f"--task {CUSTOM} needs --dataset FILE (your data in DSRL's layout) and --cost-limit KAPPA")
-    if args.eval_only and not args.checkpoint:
-        p.error("--eval-only needs --checkpoint PATH")
-    if args.video and not args.eval_only:
-        p.error("--video needs --eval-only --checkpoint PATH")
-    if args.video and not Path(args.video).resolve().parent.is_dir():
-        p.error(f"--video {args.video}: no such folder to write it in")
-    return args
+               description: str = DESCRIPTION, unused: tuple[str, ...] = ()) -> argparse.Namespace:
+    return carl_run.parse_args(Config, argv, learners, description, unused)
 
 
 def config_from_args(args: argparse.Namespace, learner: str) -> Config:
-    names = {f.name for f in dataclasses.fields(Config)}
-    return Config(**{k: v for k, v in vars(args).items() if k in names}, learner=learner)
-
-
-def load_checkpoint(path: Path) -> dict:
-    """The checkpoint, its config's keys renamed to today's names."""
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)  # load_state_dict moves tensors later
-    except Exception as err:
-        fail(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})")
-    state["config"] = {RENAMED_OPTIONS.get(key, key): value for key, value in state["config"].items()}
-    return state
-
-
-def checkpoint_dims(state: dict) -> tuple[int, int]:
-    """The observation and action sizes the run's networks were built for."""
-    if "dims" in state:
-        return tuple(state["dims"])
-    task = get_task(state["config"]["task"])  # checkpoints from before 2026-12-20, all of DSRL tasks
-    return task.obs_dim, task.act_dim
-
-
-def policy_from_checkpoint(state: dict, device: str) -> EnvPolicy:
-    cfg = Config(**state["config"])
-    actor = BACKBONES[cfg.backbone].actor_class(*checkpoint_dims(state), cfg.hidden).to(device)
-    try:
-        actor.load_state_dict(state["actor"])
-    except RuntimeError:  # osrl_baselines.py's runs keep OSRL's own networks, which need the run's data to rebuild
-        raise ValueError(f"it holds a {cfg.learner} policy, not one of carl.py's or baselines.py's actors; an OSRL "
-                         f"run's scores are in its eval.json and progress.csv") from None
-    action_range = state.get("action_range")  # (low, high) of custom data's actions, else None
-    return make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(device),
-                       None if action_range is None else ActionRange(*action_range))
-
-
-def cost_critic_from_checkpoint(state: dict, device: str) -> CostCritic | None:
-    """The run's cost critic Q_c, rebuilt to be evaluated; None for a learner without one (BC-Safe, --no-cost,
-    OSRL's)."""
-    cfg, saved = Config(**state["config"]), state["learner"].get("cost_critic")
-    if saved is None:
-        return None
-    cost_critic = CostCritic(*checkpoint_dims(state), cfg, torch.device(device), q_max=math.inf)  # no FQE step here
-    cost_critic.net.load_state_dict(saved)
-    return cost_critic
+    return carl_run.config_from_args(Config, args, learner)
 
 
 def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
@@ -1007,153 +814,7 @@ def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
         policy = carl.load_policy("runs/CarRun/carl_seed10/checkpoint.pt")
         action = policy(obs)
     """
-    try:
-        return policy_from_checkpoint(load_checkpoint(Path(checkpoint)), device)
-    except ValueError as err:
-        raise ValueError(f"{checkpoint}: {err}") from None
-
-
-def data_estimate(state: dict, cfg: Config, policy: EnvPolicy, cost_critic: CostCritic | None, path: str | None,
-                  task: Task | None) -> dict:
-    """offline_cost_estimate at the first states of the file at `path` (the run's own or --dataset's; task None:
-    custom data, checked against the policy's sizes); {} without a cost critic or a file."""
-    if cost_critic is None or path is None:
-        return {}
-    try:
-        data = load_dataset(path, task)
-    except DataError as err:
-        fail(str(err))
-    obs_dim = checkpoint_dims(state)[0]
-    if data["observations"].shape[1] != obs_dim:
-        fail(f"{path}: observations of {data['observations'].shape[1]} dimensions, and the policy's are {obs_dim}")
-    first_obs = policy.normalize(data["observations"][episode_starts(data)])
-    if task is not None:
-        horizon = task.max_steps
-    else:  # the training file's T, kept in checkpoints since 2026-12-23; before, this file's
-        horizon = state["max_steps"] if "max_steps" in state else get_task(CUSTOM, data).max_steps
-    return offline_cost_estimate(cost_critic, policy.actor, first_obs, relabel_budget(cfg, horizon))
-
-
-def eval_only(args: argparse.Namespace) -> None:
-    state = load_checkpoint(Path(args.checkpoint))
-    cfg = Config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes,
-                                       "eval_workers": args.eval_workers}))
-    task = None if cfg.task == CUSTOM else get_task(cfg.task)
-    if task is None and args.video:
-        fail(f"--video: a run on {CUSTOM} data has no env to play an episode in")
-    if task is not None and env_missing(task):
-        fail(env_missing(task))
-    try:
-        policy = policy_from_checkpoint(state, args.device)
-    except ValueError as err:
-        fail(f"{args.checkpoint}: {err}")
-    cost_critic = cost_critic_from_checkpoint(state, args.device)  # for the Monte-Carlo check of FQE, as in training
-    own_file = cfg.dataset if cfg.dataset and Path(cfg.dataset).is_file() else None  # not there on another machine
-    result = data_estimate(state, cfg, policy, cost_critic, args.dataset or own_file, task)  # from the data
-    if task is None:
-        if not result:
-            fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on, and its estimate needs "
-                 f"a cost critic and a data file (--dataset FILE)")
-    else:
-        cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
-        cost_q = EnvCostQ(cost_critic.net, policy.normalize) if cost_critic is not None else None
-        result |= evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6, cost_q=cost_q,
-                           gamma=cfg.gamma, workers=cfg.eval_workers)
-    print(json.dumps(result))
-    if args.video:
-        try:
-            episode_return, episode_cost = record_episode(policy, task, cfg.seed + 10**6, Path(args.video))
-        except Exception as err:  # e.g. MuJoCo without an OpenGL it can use
-            fail(f"--video: {task.env_id} could not be rendered ({type(err).__name__}: {err}); Safety-Gymnasium "
-                 f"needs MUJOCO_GL=egl or osmesa with that library installed")
-        print(f"{args.video}: the first evaluation episode, return {episode_return:.1f}, cost {episode_cost:.1f}",
-              file=sys.stderr)
-    print(summary_line(cfg, result))
-
-
-def default_out(cfg: Config) -> Path:
-    """runs/<task>/<learner>_seed<seed>; on a backbone other than TD3-BC the learner is named <learner>-<backbone>."""
-    learner = cfg.learner if cfg.backbone == "td3bc" else f"{cfg.learner}-{cfg.backbone}"
-    return Path("runs") / cfg.task / f"{learner}_seed{cfg.seed}"
-
-
-def refuse_resume_on_other_data(out: Path, path: Path, sha256: str) -> None:
-    """A resumed run must go on with the file it started on: the same path can hold another build (a new machine
-    rebuilds the dataset, and builds differ between CPUs)."""
-    started_on = started_on_other_file(out, sha256)
-    if started_on:
-        fail(f"{out} started on a file of sha256 {started_on}..., and {path} is {sha256}...: resuming would train "
-             f"on two datasets; put the run's own file there or start a new run")
-
-
-def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
-         description: str | None = None, unused: tuple[str, ...] = ()) -> None:
-    """The command line. baselines.py calls it with its own learners (then --method picks one)."""
-    args = parse_args(argv, learners, *([description] if description else []), unused=unused)
-    if note := reproducible.warning():
-        print(f"note: {note}", file=sys.stderr)
-    if args.eval_only:
-        try:
-            return eval_only(args)
-        except KeyboardInterrupt:
-            print("\ninterrupted; the evaluation did not finish and wrote nothing", file=sys.stderr)
-            raise SystemExit(130)
-    if args.resume:
-        out = Path(args.resume)
-        if not (out / "checkpoint.pt").is_file():
-            fail(f"{out}: no checkpoint.pt to resume from")
-        state = load_checkpoint(out / "checkpoint.pt")
-        if args.steps is not None and args.steps < state["step"]:
-            fail(f"--steps {args.steps} is below the {state['step']} updates {out} has done; --resume may extend a "
-                 f"run, not shorten it")
-        saved = state["config"]  # the run's own settings; where it runs (device, threads) and --steps may change
-        cfg = Config(**(saved | {"device": args.device, "steps": args.steps or saved["steps"],
-                                 "threads": args.threads or saved["threads"]}))
-    else:
-        cfg = config_from_args(args, getattr(args, "method", next(iter(learners))))
-        out = Path(cfg.out or default_out(cfg))
-        if (out / "checkpoint.pt").exists():
-            fail(f"{out} already holds a run; continue it with --resume {out} or choose another --out")
-        state = None
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1  # Linux
-        if cfg.threads > cores:
-            print(f"warning: --threads {cfg.threads} on {cores} CPU cores: torch's threads then wait on each other "
-                  f"and a run crawls; one thread per core, all runs together", file=sys.stderr)
-    task = None if cfg.task == CUSTOM else get_task(cfg.task)  # custom data defines its task (build_run)
-    if task is not None and env_missing(task):  # before any data is built or loaded: training evaluates on the env
-        fail(env_missing(task))
-    try:
-        path = Path(cfg.dataset) if cfg.dataset else find_dataset(cfg.task)  # may build it (collect.py)
-        data = load_dataset(path, task)
-    except DataError as err:
-        fail(str(err))
-    sha256 = file_sha256(path)[:12]
-    if state is not None:
-        refuse_resume_on_other_data(out, path, sha256)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg.dataset = str(path)
-    try:
-        run = build_run(cfg, data, learners)
-    except ValueError as err:
-        fail(str(err))
-    write_json(dataclasses.asdict(cfg) | {"dataset_sha256": sha256, "machine": reproducible.describe()},
-               out / "config.json")
-    if state is not None:
-        run.restore(state)
-    print(f"{cfg.task}: {run.buffer.size} transitions from {path}; kappa {cfg.cost_limit}, {cfg.learner}: "
-          f"{run.learner.description}; writing to {out}", file=sys.stderr)
-    if run.action_range is not None:
-        print(f"actions outside [-1, 1]: each dimension's range in the data, from {run.action_range.low} to "
-              f"{run.action_range.high}, is mapped onto [-1, 1] to train, and the policy's actions back "
-              f"(carl.load_policy acts in the data's units)", file=sys.stderr)
-    result = train(run, out)
-    write_json(result | {"task": cfg.task, "seed": cfg.seed, "steps": run.step, "cost_limit": cfg.cost_limit},
-               out / "eval.json")
-    plot_progress(out / "progress.csv", out / "training.png", f"{cfg.task} seed {cfg.seed}, {cfg.learner}: "
-                  f"{run.learner.description}", cfg.cost_limit, getattr(run.learner, "budget", None))
-    print(summary_line(cfg, result))
+    return carl_run.load_policy(method(), checkpoint, device)
 
 
 if __name__ == "__main__":

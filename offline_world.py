@@ -604,13 +604,13 @@ def update_lagrange(lagrange: float, mean_cost: float, limit: float, lr: float, 
 
 
 def add_dataclass_options(parser: argparse.ArgumentParser, fields_of: type, hidden: Iterable[str] = (),
-                          **help_format) -> None:
-    """One option per field of the dataclass: --field-name, its type from the annotation, its help text from
-    the field's metadata["help"] (formatted with `help_format`); metadata cli=False leaves a field out, and the
-    fields in `hidden` are left out of --help."""
+                          names: Iterable[str] | None = None, **help_format) -> None:
+    """One option per field of the dataclass (of those in `names`, if given): --field-name, its type from the
+    annotation, its help text from the field's metadata["help"] (formatted with `help_format`); metadata cli=False
+    leaves a field out, and the fields in `hidden` are left out of --help. `parser` may be an argument group."""
     for f in dataclasses.fields(fields_of):
         extra = {k: v for k, v in f.metadata.items() if k not in ("help", "cli")}
-        if not f.metadata.get("cli", True):
+        if not f.metadata.get("cli", True) or (names is not None and f.name not in names):
             continue
         flag, text = "--" + f.name.replace("_", "-"), f.metadata["help"].format(**help_format)
         text = argparse.SUPPRESS if f.name in hidden else text

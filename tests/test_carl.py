@@ -2,6 +2,7 @@
 import csv
 import dataclasses
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -16,6 +17,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 import carl
+import carl_run
 import offline_world as world
 from tabular import episode_cost
 from conftest import png_size, sigint_as_in, write_dataset
@@ -129,6 +131,50 @@ def test_bad_option_value_exits_2_with_one_line(option, capsys):
     assert exit_info.value.code == 2
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and BAD_OPTIONS[option] in lines[0], lines
+
+
+def help_text(capsys, learners=carl.LEARNERS, unused=()) -> str:
+    with pytest.raises(SystemExit) as exit_info:
+        carl.parse_args(["--help"], learners, unused=unused)
+    assert exit_info.value.code == 0
+    return capsys.readouterr().out
+
+
+def help_sections(text: str) -> dict[str, str]:
+    """--help's argument groups: title -> the text under it."""
+    parts = re.split(r"^(\S[^\n]*):\n", text, flags=re.M)
+    return dict(zip(parts[1::2], parts[2::2]))
+
+
+def test_help_is_grouped_by_part_and_the_guards_say_they_depart_from_the_paper(capsys):
+    sections = help_sections(help_text(capsys))
+    expected = {"data and run": "--task", "CARL": "--hard-filter", "the project's guards on the cost critic":
+                "--fqe-bound", "all networks": "--gamma", "TD3-BC (Fujimoto & Gu, 2021)": "--policy-delay",
+                "IQL (Kostrikov et al., 2022), with --backbone iql": "--expectile",
+                "evaluation, logging and checkpoints": "--eval-every", "resume and eval-only": "--eval-only"}
+    for title, option in expected.items():
+        assert option in sections[title], title
+    guards = sections["the project's guards on the cost critic"]
+    assert "departures from the paper" in guards and "docs/cost_critic.md" in guards and "200k" in guards
+    for guard in ("--fqe-bound", "--cost-layer-norm"):
+        own_help = guards.split(guard + ",")[1].split("\n  --")[0]
+        assert "departure from the paper" in own_help, guard
+    assert "--fqe-bound" not in sections["CARL"] and "--hard-filter" not in sections["data and run"]
+
+
+def test_a_part_whose_options_a_script_does_not_read_is_left_out_of_its_help(capsys):
+    import baselines
+
+    sections = help_sections(help_text(capsys, baselines.BASELINES, baselines.CARL_ONLY_OPTIONS))
+    assert not any(title.startswith("IQL") for title in sections)  # baselines.py reads none of IQL's options
+    assert "--cost-limit" in sections["CARL"] and "--hard-filter" not in sections["CARL"]
+    assert "--method" in sections["data and run"]
+
+
+def test_every_option_of_config_is_in_a_part_of_help():
+    grouped = [name for _, _, names in carl_run.OPTION_GROUPS for name in names]
+    options = [f.name for f in dataclasses.fields(carl.Config) if f.metadata.get("cli", True)]
+    assert sorted(grouped) == sorted(options)
 
 
 def test_version_prints_the_projects_version_and_exits_0(capsys):
@@ -480,7 +526,7 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
     def no_opengl(*args):
         raise RuntimeError("an OpenGL platform library has not been loaded into this process")
 
-    monkeypatch.setattr(carl, "record_episode", no_opengl)
+    monkeypatch.setattr(carl_run, "record_episode", no_opengl)
     capsys.readouterr()
     with pytest.raises(SystemExit) as stop:
         carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--eval-episodes", "1",
@@ -749,7 +795,7 @@ def test_resume_refuses_to_shorten_a_run(finished_run, capsys):
 def test_more_threads_than_cores_are_warned_of(finished_run, capsys, monkeypatch):
     out, printed = finished_run
     assert "warning: --threads" not in printed  # SMALL's one thread
-    monkeypatch.setattr(carl.os, "sched_getaffinity", lambda pid: {0})  # a one-core machine: two threads are many
+    monkeypatch.setattr(carl_run.os, "sched_getaffinity", lambda pid: {0})  # a one-core machine: two threads are many
     threads = torch.get_num_threads()
     carl.main(["--resume", str(out), "--threads", "2"])
     torch.set_num_threads(threads)

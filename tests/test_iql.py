@@ -1,5 +1,6 @@
 """Tests of the IQL backbone (Table 2): the expectile loss, IQL's values on a known MDP, CARL's wrapper being the
 same on both backbones, and IQL through the whole CLI (training, --no-cost, resume, determinism, --eval-only)."""
+import dataclasses
 import json
 import math
 import subprocess
@@ -167,7 +168,7 @@ def test_carl_relabels_the_same_way_on_both_backbones(dataset):
 
 
 def test_backbone_choices_are_the_registry():
-    field = next(f for f in carl.dataclasses.fields(carl.Config) if f.name == "backbone")
+    field = next(f for f in dataclasses.fields(carl.Config) if f.name == "backbone")
     assert field.metadata["choices"] == list(carl.BACKBONES)
 
 
