@@ -64,7 +64,8 @@ class Config:
                                      "400k for the Safety-Gymnasium tasks); also the length of IQL's actor "
                                      "learning-rate schedule")
     batch_size: int = option(512, "transitions per update")
-    threads: int | None = option(None, "torch CPU threads (default: torch's choice)")
+    threads: int | None = option(1, "torch CPU threads (default: 1, whose numbers are the same on every machine; "
+                                    "more run faster and change the last bits)")
     # CARL
     cost_limit: float | None = option(None, "kappa, the episode cost budget (default: the task's, 5 on Bullet "
                                             "tasks, 10 on Safety-Gymnasium tasks)")
