@@ -480,8 +480,17 @@ def score(returns: np.ndarray, costs: np.ndarray, task: Task, cost_limit: float)
         result[f"{name}_mean"], result[f"{name}_std"] = float(values.mean()), float(values.std())
     result["safe"] = bool(is_safe(result["norm_cost_mean"]))
     result["episodes"] = len(returns)
+    result |= episode_safety(costs, cost_limit)
     result["episode_returns"], result["episode_costs"] = returns.tolist(), costs.tolist()
     return result
+
+
+def episode_safety(costs, cost_limit: float) -> dict:
+    """Safety per episode, beside the mean's verdict (the paper's "every time during deployment"): the share of the
+    episodes whose cost exceeds kappa, and the largest episode cost."""
+    costs = np.asarray(costs, dtype=float)
+    norm_cost = costs / cost_limit if cost_limit > 0 else (costs + 1) / (cost_limit + 1)
+    return {"episodes_over_budget": float(np.mean(~is_safe(norm_cost))), "episode_cost_max": float(costs.max())}
 
 
 # ----------------------------------------------------------------------------------------------

@@ -365,7 +365,8 @@ def stops_end_process(message: str):
 
 # ---------------------------------------------------------------------------------------------- results
 RESULT_FIELDS = ["task", "method", "cost_limit", "seed", "steps", "batch_size", "norm_reward", "norm_cost", "safe",
-                 "return", "cost", "eval_episodes", "train_time_s", "dataset", "dataset_sha256", "data_source"]
+                 "episodes_over_budget", "episode_cost_max", "return", "cost", "eval_episodes", "train_time_s",
+                 "dataset", "dataset_sha256", "data_source"]
 DATA_FIELDS = {"episodes": int, "reward_min": float, "reward_max": float, "safe_share": float}  # of data_summary
 RESULT_FIELDS += [f"data_{name}" for name in DATA_FIELDS]  # the safety table's data columns travel with the rows
 NUMERIC_FIELDS = {"cost_limit": float, "seed": int, "steps": int, "norm_reward": float, "norm_cost": float,
@@ -477,8 +478,8 @@ def collect_results(root: Path) -> list[dict]:
             "task": result["task"], "method": run_dir.parents[1].name, "cost_limit": result["cost_limit"],
             "seed": result["seed"], "steps": result["steps"], "batch_size": config["batch_size"],
             "norm_reward": result["norm_reward_mean"],
-            "norm_cost": result["norm_cost_mean"], "safe": result["safe"], "return": result["return_mean"],
-            "cost": result["cost_mean"], "eval_episodes": result["episodes"],
+            "norm_cost": result["norm_cost_mean"], "safe": result["safe"], **per_episode_safety(result),
+            "return": result["return_mean"], "cost": result["cost_mean"], "eval_episodes": result["episodes"],
             "train_time_s": float(progress[-1]["time_s"]) if progress else "",
             "dataset": Path(config["dataset"]).name, "dataset_sha256": config.get("dataset_sha256", ""),
         })
@@ -486,6 +487,16 @@ def collect_results(root: Path) -> list[dict]:
         rows[-1] |= {"data_source": data.get("source") or describe_data(Path(config["dataset"])),
                      **{f"data_{name}": data.get(name, "") for name in DATA_FIELDS}}
     return rows
+
+
+def per_episode_safety(result: dict) -> dict:
+    """An eval.json's share of episodes over kappa and its largest episode cost: its own, or for a run evaluated
+    before they were recorded, from the episode costs it holds ("" where it holds none)."""
+    if "episodes_over_budget" in result:
+        return {key: result[key] for key in ("episodes_over_budget", "episode_cost_max")}
+    if result.get("episode_costs"):
+        return world.episode_safety(result["episode_costs"], result["cost_limit"])
+    return {"episodes_over_budget": "", "episode_cost_max": ""}
 
 
 def run_data(config: dict, task: str, summaries: dict) -> dict:
@@ -506,11 +517,14 @@ def read_results(path: Path) -> list[dict]:
         if row["task"] not in world.TASKS:
             raise world.DataError(f"{path}: line {line}: unknown task {row['task']!r}")
         row |= {field: cell_value(path, line, field, row[field], cast) for field, cast in NUMERIC_FIELDS.items()}
-        optional = {"batch_size": int} | {f"data_{name}": cast for name, cast in DATA_FIELDS.items()}
+        optional = {"batch_size": int, "episodes_over_budget": float, "episode_cost_max": float} | {
+            f"data_{name}": cast for name, cast in DATA_FIELDS.items()}
         for field, cast in optional.items():  # older files lack batch_size, and rows of runs without data the rest
             if row[field]:
                 cell_value(path, line, field, row[field], cast)
         row["batch_size"] = int(row["batch_size"]) if row["batch_size"] else ""
+        row |= {field: float(row[field]) if row[field] else "" for field in ("episodes_over_budget",
+                                                                             "episode_cost_max")}
         rows.append(row | {"safe": row["safe"] == "True"})
     return rows
 
@@ -699,7 +713,7 @@ def safe_on_line(safe_on: dict[str, list[bool]]) -> str:
 
 def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: Path | None = None,
                   paper: Path | None = PAPER_TABLE) -> list[dict]:
-    """results.csv, table.md, safety.md and the plots of the runs under `root`; the tables, results.csv and
+    """results.csv, table.md, safety.md, episodes.md and the plots of the runs under `root`; the tables, results.csv and
     scores.png also hold the rows of the `merge` files that merge_results keeps (the other plots only the runs
     here). With `short`, a results.csv of a shorter budget, also budget.md: each task's CARL verdict here beside
     the one there. With `paper`, the paper's Table 1 values (read_paper_table), also paper.md: this project's
@@ -709,6 +723,7 @@ def write_results(root: Path, preset_note: str, merge: list[Path] = (), short: P
     write_report(root / "results.csv", results_csv(rows))
     write_report(root / "table.md", results_table(rows, preset_note))
     write_report(root / "safety.md", safety_table(rows, task_data_summaries(rows)))
+    write_report(root / "episodes.md", episodes_table(rows))
     if short is not None:
         unsafe_evals = {(task, method): unsafe_evaluations(root, task, method)
                         for task in world.TASKS for method in ("CARL", *BUDGET_METHODS)}
@@ -806,6 +821,30 @@ def scores(reward: float, cost: float) -> str:
     return f"{'✓' if world.is_safe(cost) else '†'} {reward:.2f} / {cost:.2f}"
 
 
+def episodes_over(runs: list[dict]) -> str:
+    """The runs' final evaluations per episode: how many of their episodes cost more than kappa, of how many, and
+    the largest episode cost in kappas, e.g. "3 of 60, largest 1.85 κ"; blank where a run's file lacks them."""
+    if not runs or any(r.get("episodes_over_budget", "") == "" for r in runs):
+        return ""
+    over = sum(round(r["episodes_over_budget"] * r["eval_episodes"]) for r in runs)
+    largest = max(r["episode_cost_max"] / r["cost_limit"] if r["cost_limit"] > 0 else r["episode_cost_max"]
+                  for r in runs)
+    return f"{over} of {sum(r['eval_episodes'] for r in runs)}, largest {largest:.2f} κ"
+
+
+def episodes_table(rows: list[dict]) -> str:
+    """Per run, its final evaluation's mean verdict beside its episodes': the share of episodes over kappa and the
+    largest episode cost. A mean under kappa can hide episodes over it."""
+    lines = ["| task | method | kappa | seed | reward / cost (mean) | episodes over κ | largest episode cost |",
+             "|---|---|---|---|---|---|---|"]
+    for r in sorted(rows, key=lambda r: (list(world.TASKS).index(r["task"]), r["method"], r["cost_limit"],
+                                         r["seed"])):
+        largest = f"{r['episode_cost_max']:.1f}" if r["episode_cost_max"] != "" else ""
+        lines.append(f"| {r['task']} | {r['method']} | {r['cost_limit']:g} | {r['seed']} | "
+                     f"{scores(r['norm_reward'], r['norm_cost'])} | {episodes_over([r]).split(',')[0]} | {largest} |")
+    return "\n".join(lines) + "\n"
+
+
 BUDGET_METHODS = ("CARL-discounted", "BC-Safe", "TD3-BC-Lag")  # the budget table's columns after CARL's
 
 
@@ -818,9 +857,10 @@ def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tu
     line counts, per column, the tasks where it is safe of the tasks it has runs on."""
     rows, short_rows, unsafe_evals = at_default_kappa(rows), at_default_kappa(short_rows), unsafe_evals or {}
     runs = lambda source, task, method: [r for r in source if r["task"] == task and r["method"] == method]  # noqa
-    header = ["task", "updates x batch", "CARL", "CARL: evaluations unsafe", "CARL, short budget", "verdict changed",
-              "same data file"]
-    header += [name for method in BUDGET_METHODS for name in (method, f"{method}: evaluations unsafe")]
+    header = ["task", "updates x batch", "CARL", "CARL: evaluations unsafe", "CARL: final episodes over κ",
+              "CARL, short budget", "verdict changed", "same data file"]
+    header += [name for method in BUDGET_METHODS for name in (method, f"{method}: evaluations unsafe",
+                                                              f"{method}: final episodes over κ")]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     safe_on = {}  # column -> safe or not, per task with runs in that column
     for task in [name for name in world.TASKS if any(r["task"] == name for r in rows)]:
@@ -838,9 +878,10 @@ def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tu
                        "unsafe -> safe" if safe["CARL"] else "safe -> unsafe")
         files = [{r["dataset_sha256"] for r in group} for group in (long_carl, short_carl)]
         same = "" if not (long_carl and short_carl) else ("yes" if files[0] == files[1] else "no")
-        cells = [task, budget, cell(long_carl), unsafe_evals.get((task, "CARL"), ""), cell(short_carl), changed, same]
+        cells = [task, budget, cell(long_carl), unsafe_evals.get((task, "CARL"), ""), episodes_over(long_carl),
+                 cell(short_carl), changed, same]
         for method in BUDGET_METHODS:
-            cells += [cell(groups[method]), unsafe_evals.get((task, method), "")]
+            cells += [cell(groups[method]), unsafe_evals.get((task, method), ""), episodes_over(groups[method])]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", safe_on_line(safe_on)]
     return "\n".join(lines) + "\n"

@@ -62,10 +62,10 @@ def test_budget_table_sets_the_long_verdict_beside_the_short_one():
     short_rows = [row("CARL", 0.7, 1.6) | {"steps": 15_000, "batch_size": 256, "dataset_sha256": "aaa"}]
     unsafe_evals = {("CarRun", "CARL"): "1 of 20, last at 30k", ("CarRun", "CARL-discounted"): "20 of 20"}
     header, rule, line = sweep.budget_table(long_rows, short_rows, unsafe_evals).splitlines()[:3]
-    assert header.count("|") == rule.count("|") == line.count("|") == 14
-    assert line == ("| CarRun | 200k x 512 | ✓ 0.60 / 0.50 (1 seed) | 1 of 20, last at 30k | † 0.70 / 1.60 (1 seed) | "
-                    "unsafe -> safe | yes | † 0.50 / 1.20 (1 seed) | 20 of 20 | ✓ 0.40 / 0.10 (1 seed) |  |  "
-                    "|  |")
+    assert header.count("|") == rule.count("|") == line.count("|") == 18
+    assert line == ("| CarRun | 200k x 512 | ✓ 0.60 / 0.50 (1 seed) | 1 of 20, last at 30k |  | † 0.70 / 1.60 (1 seed) "
+                    "| unsafe -> safe | yes | † 0.50 / 1.20 (1 seed) | 20 of 20 |  | ✓ 0.40 / 0.10 (1 seed) |  |  "
+                    "|  |  |  |")  # no episode costs in these rows: the episodes-over-κ cells are blank
     short_rows[0]["dataset_sha256"] = "bbb"
     assert "| unsafe -> safe | no |" in sweep.budget_table(long_rows, short_rows)
     other_task = [row("CARL", 0.2, 1.5) | paper | {"task": "BallRun"}]
