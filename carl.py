@@ -71,10 +71,13 @@ class Config:
                                             "tasks, 10 on Safety-Gymnasium tasks)")
     penalty: str = option("rmax", "the rule for Eq. 5's relabeled reward: -R_max (R_max the largest |reward| in "
                                   "the data) or -V_max = -R_max/(1-gamma) (Table 3)", choices=["rmax", "vmax"])
-    threshold: str = option("kappa", "the rule for what Q_c is compared with: kappa (Eq. 5), the per-step "
-                                     "discounted kappa(1-g^T)/((1-g)T), or guaranteed: kappa/(1+(T-1)(1-g)), the "
-                                     "largest bound on Q_c that keeps an episode's expected cost within kappa "
-                                     "(tabular/episode_cost.py)", choices=["kappa", "discounted", "guaranteed"])
+    threshold: str = option("kappa", "the rule for what Q_c is compared with: kappa (Eq. 5 as the paper writes "
+                                     "it; the default until the paper-budget comparison decides, docs/results.md), "
+                                     "the per-step discounted kappa(1-g^T)/((1-g)T) (OSRL's conversion of an "
+                                     "episode budget, which the paper's own CARL rows match on the Velocity "
+                                     "tasks), or guaranteed: kappa/(1+(T-1)(1-g)), the largest bound on Q_c that "
+                                     "keeps an episode's expected cost within kappa (tabular/episode_cost.py)",
+                            choices=["kappa", "discounted", "guaranteed"])
     cost_updates: int = option(1, "M: FQE steps per iteration")
     backbone_updates: int = option(1, "K: backbone steps per iteration (TD3-BC's actor still steps every "
                                       "--policy-delay of them)")
