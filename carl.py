@@ -27,7 +27,7 @@ import copy
 import math
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Callable, Protocol
 
@@ -37,6 +37,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 import carl_run
+from carl_run import CheckpointError  # noqa: F401  what load_policy raises, as carl.CheckpointError
 from carl_run import EnvPolicy, make_env_cost_q, make_policy  # the policy as the env sees it
 from offline_world import (CUSTOM, ActionRange, CostQ, Interrupts, MetricLog, Policy, Task, Terminated,
                            episode_starts, get_task, play_episodes, play_in_parallel, score)
@@ -113,6 +114,14 @@ class Config:
     log_every: int = option(1_000, "updates between progress.csv rows")
     checkpoint_every: int = option(10_000, "updates between checkpoints")
     learner: str = option("carl", "", cli=False)  # a key of the learners main() was given (baselines.py adds its own)
+
+    def __post_init__(self):
+        """Each option with choices holds one of them: a library caller's typo is refused, not read as another
+        rule (the command line's choices guard only the command line)."""
+        for f in fields(self):
+            choices = f.metadata.get("choices")
+            if choices is not None and getattr(self, f.name) not in choices:
+                raise ValueError(f"Config.{f.name} must be one of {', '.join(choices)}, got {getattr(self, f.name)!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -210,7 +219,7 @@ class TD3BC:
     staying close to the data's actions, lambda = alpha / mean |Q1| (their Eq. 3)."""
 
     name, actor_class = "TD3-BC", Actor
-    extra_metrics = ("bc_lambda",)  # lambda of the last actor step: it spikes when mean |Q1| nears 0
+    extra_metrics = ("bc_lambda",)  # lambda of the actor steps: it spikes when mean |Q1| nears 0
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, generator: torch.Generator):
         self.cfg, self.generator = cfg, generator
@@ -219,12 +228,13 @@ class TD3BC:
         self.actor_target, self.critic_target = copy.deepcopy(self.actor), copy.deepcopy(self.critic)
         self.actor_optim, self.critic_optim = make_adam(self.actor, cfg.lr), make_adam(self.critic, cfg.lr)
         self.updates = 0
-        self.last_actor_loss = self.last_lambda = torch.zeros((), device=device)
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         return self.actor(obs)
 
     def update(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """A critic step, and every policy_delay-th update an actor step: actor_loss and bc_lambda are the actor
+        steps' alone (a log row averages them over the actor steps of its window)."""
         cfg = self.cfg
         with torch.no_grad():  # TD3's target: clipped double Q at a smoothed target action
             noise = torch.randn(batch["actions"].shape, device=batch["actions"].device, generator=self.generator)
@@ -237,12 +247,13 @@ class TD3BC:
         gradient_step(self.critic_optim, critic_loss)
 
         self.updates += 1
+        metrics = {"critic_loss": critic_loss.detach(), "q": q.detach().mean()}
         if self.updates % cfg.policy_delay == 0:
-            self.last_actor_loss, self.last_lambda = self.actor_step(batch)
+            actor_loss, lmbda = self.actor_step(batch)
             soft_update(self.critic_target, self.critic, cfg.tau)
             soft_update(self.actor_target, self.actor, cfg.tau)
-        return {"critic_loss": critic_loss.detach(), "actor_loss": self.last_actor_loss, "q": q.detach().mean(),
-                "bc_lambda": self.last_lambda}
+            metrics |= {"actor_loss": actor_loss, "bc_lambda": lmbda}
+        return metrics
 
     def actor_objective(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """What the actor maximizes, per row: Q1(s, pi(s)) (the Lagrangian baseline subtracts lambda Q_c)."""
@@ -259,14 +270,13 @@ class TD3BC:
 
     def state_dict(self) -> dict:
         networks = ("actor", "critic", "actor_target", "critic_target", "actor_optim", "critic_optim")
-        return {name: getattr(self, name).state_dict() for name in networks} | {
-            "updates": self.updates, "last_actor_loss": self.last_actor_loss, "last_lambda": self.last_lambda}
+        return {name: getattr(self, name).state_dict() for name in networks} | {"updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
-        for name, value in state.items():  # checkpoints from before bc_lambda was logged have no last_lambda
-            if name in ("updates", "last_actor_loss", "last_lambda"):
-                setattr(self, name, value)
-            else:
+        for name, value in state.items():
+            if name == "updates":
+                self.updates = value
+            elif name not in ("last_actor_loss", "last_lambda"):  # what checkpoints before 2026-12-24 logged
                 getattr(self, name).load_state_dict(value)
 
 
@@ -331,6 +341,8 @@ class IQL:
 
     name, actor_class = "IQL", GaussianActor
     extra_metrics = ("value_loss", "v", "advantage")
+    # a resume may not extend the run: the schedule's past steps followed the first length (carl_run.py refuses)
+    fixed_length = "IQL's actor learning rate decays by a cosine over the run's --steps"
 
     def __init__(self, obs_dim: int, act_dim: int, cfg: Config, device: torch.device, generator: torch.Generator):
         if cfg.steps is None:
@@ -545,9 +557,21 @@ def make_carl(cfg: Config, task: Task, data: dict[str, np.ndarray], device: torc
     if cfg.no_cost:
         return PlainBackbone(backbone, cfg), data
     cost_critic = CostCritic(task.obs_dim, task.act_dim, cfg, device, cost_q_max(cfg, data["costs"]))
+    warn_if_carl_does_nothing(cfg, data, backbone.name)
     variant = HardFilterCARL if cfg.hard_filter else CARL
     return variant(backbone, cost_critic, cfg, relabel_budget(cfg, task.max_steps),
                    penalty_size(cfg, data["rewards"])), data
+
+
+def warn_if_carl_does_nothing(cfg: Config, data: dict[str, np.ndarray], backbone: str) -> None:
+    """Say in one line where the data leaves CARL nothing to do: no cost (Q_c is 0, nothing is above the budget)
+    or no reward (Eq. 5's -R_max is 0, so a relabel changes no reward)."""
+    if not data["costs"].any():
+        print(f"warning: every cost in the data is 0: Q_c is 0 and nothing is relabeled, so CARL is plain {backbone} "
+              f"on it (--no-cost)", file=sys.stderr)
+    elif not data["rewards"].any() and not cfg.hard_filter:
+        print("warning: every reward in the data is 0: Eq. 5's penalty -R_max is 0, so relabeling changes no reward "
+              "and CARL learns as its backbone alone would", file=sys.stderr)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -559,8 +583,12 @@ def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed:
 
     With `cost_q`, also the Monte-Carlo check of FQE: the mean of Q_c(s_t, pi(s_t)) over the visited states
     against the mean discounted cost the policy collected from them (cut at the episode's end), and the same at
-    the first states alone. Episode i is seeded with seed + i; with `workers` > 1 the episodes are split into that
-    many blocks, each played in a fresh env by a worker process.
+    the first states alone. The two are not alike: FQE bootstraps through timeouts, so Q_c is a discounted cost
+    over an unending future, and an exact critic reads more than the collected cost (1.75 times it at T = 200 for a
+    constant per-step cost, 1.11 at T = 1000); no state of a 200-step episode is far enough from its end for the
+    cut to vanish, so the figures stay as measured and carl_run.monte_carlo_note says how to read them. Episode i is
+    seeded with seed + i; with `workers` > 1 the episodes are split into that many blocks, each played in a fresh
+    env by a worker process.
     """
     seeds = [seed + episode for episode in range(episodes)]
     if workers > 1:
@@ -674,8 +702,29 @@ class Run:
                                    self.cfg.gamma, self.cfg.eval_workers)
 
 
+# past this, a critic's squared errors near float32's largest number (3.4e38) and its gradients' squares past it
+VALUE_LIMIT = 1e15
+
+
+def trainable_data_problem(cfg: Config, task: Task, data: dict[str, np.ndarray]) -> str | None:
+    """Why the networks cannot be trained on the data, in one line; None if they can."""
+    where = cfg.dataset or "the data"
+    if task.obs_dim == 0 or task.act_dim == 0:
+        return f"{where}: {'observations' if task.obs_dim == 0 else 'actions'} have 0 columns: nothing to learn from"
+    for key, name in (("rewards", "R_max"), ("costs", "c_max")):
+        largest = float(np.abs(data[key]).max())
+        if largest / (1 - cfg.gamma) > VALUE_LIMIT:
+            return (f"{where}: {key} reach {largest:.3g}, so values up to {name}/(1-gamma) = "
+                    f"{largest / (1 - cfg.gamma):.3g}: past {VALUE_LIMIT:g}, float32's squared errors overflow; "
+                    f"rescale the {key}")
+    return None
+
+
 def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
+    """The run the config and data make; ValueError, in one line, where they make none."""
     task = get_task(cfg.task, data)
+    if problem := trainable_data_problem(cfg, task, data):
+        raise ValueError(problem)
     if cfg.cost_limit is None:
         if not task.has_env:
             raise ValueError(f"the {CUSTOM} task has no default cost limit: give one (--cost-limit)")
@@ -686,11 +735,14 @@ def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, Lear
     torch.manual_seed(cfg.seed)
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
     if cfg.learner not in learners:
-        raise ValueError(f"unknown learner {cfg.learner!r} (baselines are run and resumed with baselines.py)")
+        raise ValueError(f"unknown learner {cfg.learner!r} here ({carl_run.script_of(cfg.learner)} trains it)")
     action_range = None if task.has_env else ActionRange.of(data["actions"])
     if action_range is not None:
         data = data | {"actions": action_range.to_unit(data["actions"])}
     learner, data = learners[cfg.learner](cfg, task, data, device, generator)
+    if cfg.batch_size > len(data["rewards"]):
+        print(f"warning: --batch-size {cfg.batch_size} is more than the {len(data['rewards'])} transitions "
+              f"{cfg.learner} trains on: each batch draws rows more than once", file=sys.stderr)
     return Run(cfg, task, device, ReplayBuffer(data, device, generator), learner, generator,
                action_range=action_range)
 
@@ -699,6 +751,8 @@ def warn_if_cost_critic_diverged(run: Run, row: dict, write: Callable[[str], Non
     """Say once when the mean Q_c passes c_max / (1 - gamma), a value no policy can have."""
     cost_critic = getattr(run.learner, "cost_critic", None)
     if cost_critic is None or "diverged" in run.warnings_shown or row.get("cost_q", 0.0) <= cost_critic.q_max:
+        return
+    if cost_critic.q_max == 0:  # no cost in the data: a critic's last bits above 0 are no divergence (said at start)
         return
     run.warnings_shown.add("diverged")
     write(f"warning: at step {row['step']} the batch's mean Q_c is {row['cost_q']:.1f}, above c_max/(1-gamma) = "
@@ -715,6 +769,14 @@ def warn_if_hard_filter_stalled(run: Run, row: dict, write: Callable[[str], None
     write(f"warning: at step {row['step']} the hard filter has dropped every row of every batch since the last "
           f"log row (Q_c > {run.learner.budget:.2f} everywhere): the policy is not learning "
           f"(progress.csv: relabeled = 1)")
+
+
+def stop_if_diverged(row: dict) -> None:
+    """FloatingPointError, in one line, where a loss of the log row is NaN or inf: the run cannot recover."""
+    broken = [f"{key} {value}" for key, value in row.items() if "loss" in key and not math.isfinite(value)]
+    if broken:
+        raise FloatingPointError(f"at step {row['step']} {', '.join(broken)}: training diverged and stops here "
+                                 f"(progress.csv has its rows; checkpoint.pt is the last saved before)")
 
 
 def train(run: Run, out: Path) -> dict:
@@ -750,6 +812,7 @@ def train(run: Run, out: Path) -> dict:
                                 cost=f"{evaluation['norm_cost_mean']:.2f}")
         with interrupts.deferred():  # the row written and the sums reset, or neither
             row = log.write(run.step, time.time() - start, evaluation)
+        stop_if_diverged(row)
         for warn in (warn_if_cost_critic_diverged, warn_if_hard_filter_stalled):
             warn(run, row, lambda text: bar.write(text, file=sys.stderr))
 
@@ -766,6 +829,9 @@ def train(run: Run, out: Path) -> dict:
                 report()
                 if due(cfg.checkpoint_every):
                     save()
+        except FloatingPointError:
+            bar.close()
+            raise
         except (KeyboardInterrupt, Terminated) as stop:
             bar.close()
             save()

@@ -17,6 +17,7 @@ import dataclasses
 import json
 import math
 import os
+import pickle
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +31,7 @@ from collect import find_dataset  # DSRL's file, the project's built one, or a n
 from offline_world import (CUSTOM, TASKS, ActionRange, DataError, DefaultsFormatter, OneLineErrorParser, Task,
                            __version__, add_dataclass_options, env_missing, episode_starts, fail, file_sha256,
                            get_task, load_dataset, plot_progress, record_episode, resolve_task, save_atomic,
-                           started_on_other_file, write_json)
+                           write_json)
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,26 @@ OPTION_RANGES = {  # float options: (admissible, in words); NaN and inf are refu
     "max_exp_advantage": (lambda v: v > 0, "> 0"),
 }
 RENAMED_OPTIONS = {"policy_updates": "backbone_updates"}  # config keys of runs saved by earlier versions
+# Which script trains (and resumes) each learner: a run names its learner, and a resume by another script names this
+LEARNER_SCRIPTS = {"carl": "carl.py", "bc-safe": "baselines.py", "lagrangian": "baselines.py",
+                   **{name: "osrl_baselines.py" for name in ("cpq", "coptidice", "bcql", "bearl", "cdt")}}
+# CARL's own options, which --no-cost (the backbone alone) does not read
+CARL_OPTIONS = ("penalty", "threshold", "cost_updates", "hard_filter", "fqe_bound", "cost_layer_norm")
+HONOURED_ON_RESUME = ("steps", "device", "threads")  # the rest of a resumed run's settings are its own
+# what --eval-only reads of the command line; the training options are the run's
+HONOURED_ON_EVAL = ("dataset", "device", "threads", "eval_episodes", "eval_workers", "cost_limit")
+
+
+class CheckpointError(DataError, ValueError):
+    """A checkpoint or run folder that cannot be used; the message names it and the problem, in one line."""
+
+
+def script_of(learner: str) -> str:
+    return LEARNER_SCRIPTS.get(learner, "the script that trained it")
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
 
 
 def add_config_options(parser: argparse.ArgumentParser, config: type, learners: dict,
@@ -145,6 +166,7 @@ def parse_args(config: type, argv: list[str] | None, learners: dict, description
     add_config_options(p, config, learners, unused)
     add_run_options(p)
     args = p.parse_args(argv)
+    args.given = given_options(p, argv, list(vars(args)))
     try:
         if args.task != CUSTOM:
             args.task = resolve_task(args.task)  # DSRL's names become the short one (config.json keeps that)
@@ -157,13 +179,60 @@ def parse_args(config: type, argv: list[str] | None, learners: dict, description
         p.error(error)
     if args.task == CUSTOM and not args.resume and (args.dataset is None or args.cost_limit is None):
         p.error(f"--task {CUSTOM} needs --dataset FILE (your data in DSRL's layout) and --cost-limit KAPPA")
-    if args.eval_only and not args.checkpoint:
-        p.error("--eval-only needs --checkpoint PATH")
-    if args.video and not args.eval_only:
-        p.error("--video needs --eval-only --checkpoint PATH")
-    if args.video and not Path(args.video).resolve().parent.is_dir():
-        p.error(f"--video {args.video}: no such folder to write it in")
+    if error := contradiction(args, unused):
+        p.error(error)
+    if args.video and (error := video_problem(Path(args.video))):
+        p.error(f"--video {args.video}: {error}")
     return args
+
+
+def given_options(parser: argparse.ArgumentParser, argv: list[str] | None, dests: list[str]) -> set[str]:
+    """The options the command line names, whatever their values (a default given explicitly counts): argparse
+    leaves alone what a namespace holds already, but for the options it parses."""
+    unset = object()
+    parsed = parser.parse_args(argv, namespace=argparse.Namespace(**{dest: unset for dest in dests}))
+    return {dest for dest, value in vars(parsed).items() if value is not unset}
+
+
+def contradiction(args: argparse.Namespace, unused: tuple[str, ...]) -> str | None:
+    """Options that cannot go together, in one line; None if there are none."""
+    if args.resume and args.eval_only:
+        return "--resume continues a run's training and --eval-only evaluates a checkpoint: give one of them"
+    if args.eval_only and not args.checkpoint:
+        return "--eval-only needs --checkpoint PATH"
+    if args.checkpoint and not args.eval_only:
+        return f"--checkpoint is read by --eval-only only (a run resumes from its folder: --resume DIR)"
+    if args.video and not args.eval_only:
+        return "--video needs --eval-only --checkpoint PATH"
+    ignored = [flag(name) if not isinstance(getattr(args, name), bool) else as_option(name, getattr(args, name))
+               for name in CARL_OPTIONS if name in args.given and name not in unused]
+    if args.no_cost and ignored:
+        return f"--no-cost trains the backbone alone, which reads none of CARL's {', '.join(ignored)}"
+    return None
+
+
+def video_problem(path: Path) -> str | None:
+    """Why the GIF cannot be written at `path`, checked before the episode is rendered; None if it can."""
+    folder = path.absolute().parent
+    if not folder.is_dir():
+        return "no such folder to write it in"
+    if path.is_dir():
+        return "is a directory"
+    if not os.access(folder, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        return f"{folder if not path.exists() else path} is not writable"
+    return None
+
+
+def out_problem(out: Path) -> str | None:
+    """Why a run cannot be written in the folder `out` (which may not exist yet); None if it can."""
+    if out.exists() and not out.is_dir():
+        return f"{out} exists and is not a directory"
+    folder = out if out.exists() else next(parent for parent in out.absolute().parents if parent.exists())
+    if not folder.is_dir():
+        return f"{out} cannot be made: {folder} is not a directory"
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return f"{out} cannot be written: {folder} is not writable"
+    return None
 
 
 def config_from_args(config: type, args: argparse.Namespace, learner: str):
@@ -191,25 +260,84 @@ def save_checkpoint(run, path: Path) -> None:
     save_atomic(checkpoint_of(run), path)
 
 
-def restore(run, state: dict) -> None:
-    """The run as checkpoint_of saw it."""
+def restore(run, state: dict, path: Path) -> None:
+    """The run as checkpoint_of saw it; CheckpointError where the checkpoint does not fit the run."""
     run.step, run.train_time = state["step"], state["train_time"]
     sums, counts = state.get("unlogged", ({}, {}))  # not in checkpoints before 2026-12-18
     run.unlogged = ({key: value.to(run.device) if torch.is_tensor(value) else value
                      for key, value in sums.items()}, counts)
-    run.learner.load_state_dict(state["learner"])
-    run.generator.set_state(state["generator"])
-    torch.set_rng_state(state["torch_rng"])
-
-
-def load_checkpoint(path: Path) -> dict:
-    """The checkpoint, its config's keys renamed to today's names."""
     try:
-        state = torch.load(path, map_location="cpu", weights_only=False)  # load_state_dict moves tensors later
+        run.learner.load_state_dict(state["learner"])
+        torch.set_rng_state(state["torch_rng"])
+    except (RuntimeError, KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: its networks do not fit the run's config, a damaged checkpoint "
+                              f"({type(err).__name__}: {one_line(err)})") from None
+    restore_generator(run, state, path)
+
+
+def restore_generator(run, state: dict, path: Path) -> None:
+    """The batch sampler's random stream as saved; a run saved on another kind of device (CUDA's Philox state
+    cannot go into a CPU generator, nor the reverse) goes on with a stream seeded by its seed and step."""
+    saved, here = state["config"]["device"], run.device
+    if torch.device(saved).type == here.type:
+        try:
+            return run.generator.set_state(state["generator"])
+        except (RuntimeError, TypeError) as err:
+            raise CheckpointError(f"{path}: its random generator's state is not a {here.type} generator's, a "
+                                  f"damaged checkpoint ({one_line(err)})") from None
+    seed = int(np.random.SeedSequence([run.cfg.seed, run.step]).generate_state(1)[0])
+    run.generator.manual_seed(seed)
+    print(f"note: the run was on {saved}, this resume is on {here}: its batches are drawn from a new random stream "
+          f"(a {torch.device(saved).type} generator's state does not load into a {here.type} one), so it goes on, "
+          f"but not as it would have on {saved}", file=sys.stderr)
+
+
+def one_line(err: BaseException) -> str:
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return lines[-1] if lines else type(err).__name__
+
+
+# what a checkpoint holds besides tensors and plain types: numpy's arrays (observation statistics, action ranges,
+# CDT's RNG state); torch.load with weights_only=True refuses every other object, which could run code
+SAFE_GLOBALS = [np.zeros(1).__reduce__()[0], np.ndarray, np.dtype] + [
+    type(np.dtype(kind)) for kind in (np.float16, np.float32, np.float64, np.int32, np.int64, np.uint8, np.uint32,
+                                      np.bool_)]
+POLICY_KEYS = ("config", "actor", "obs_mean", "obs_std")
+RESUME_KEYS = ("step", "train_time", "learner", "generator", "torch_rng")
+
+
+def load_checkpoint(path: Path, needs: tuple[str, ...] = POLICY_KEYS) -> dict:
+    """The checkpoint, its config's keys renamed to today's names; CheckpointError, in one line, where the file is
+    not one of this project's checkpoints or lacks the keys `needs`."""
+    if not Path(path).is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        with torch.serialization.safe_globals(SAFE_GLOBALS):
+            state = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves tensors later
+    except pickle.UnpicklingError as err:
+        if "global" in str(err).lower():
+            raise CheckpointError(f"{path}: holds objects other than tensors, numbers and arrays, which could run "
+                                  f"code; not a checkpoint of this project's, and not loaded") from None
+        raise CheckpointError(f"{path}: not a readable checkpoint ({one_line(err)})") from None
     except Exception as err:
-        fail(f"{path}: not a readable checkpoint ({type(err).__name__}: {err})")
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(err).__name__}: {one_line(err)})") from None
+    if not isinstance(state, dict) or not isinstance(state.get("config"), dict):
+        what = f"a dict without a run's config" if isinstance(state, dict) else f"a {type(state).__name__}"
+        raise CheckpointError(f"{path}: holds {what}, not a checkpoint of carl.py's, baselines.py's or "
+                              f"osrl_baselines.py's")
+    missing = [key for key in (*POLICY_KEYS, *needs) if key not in state]
+    if missing:
+        raise CheckpointError(f"{path}: a damaged checkpoint, without {', '.join(dict.fromkeys(missing))}")
     state["config"] = {RENAMED_OPTIONS.get(key, key): value for key, value in state["config"].items()}
     return state
+
+
+def saved_config(config: type, state: dict, path: Path, **changes):
+    """The checkpoint's config as `config`, with `changes`; CheckpointError where the saved one does not fit."""
+    try:
+        return config(**(state["config"] | changes))
+    except (TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: its config does not fit this version's ({one_line(err)})") from None
 
 
 def checkpoint_dims(state: dict) -> tuple[int, int]:
@@ -220,13 +348,51 @@ def checkpoint_dims(state: dict) -> tuple[int, int]:
     return task.obs_dim, task.act_dim
 
 
+def run_record(out: Path) -> dict:
+    """The run folder's config.json ({} where there is none); CheckpointError where it is not a run's."""
+    path = out / "config.json"
+    if not path.is_file():
+        return {}
+    try:
+        record = json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise CheckpointError(f"{path}: not a run's config.json ({one_line(err)})") from None
+    if not isinstance(record, dict):
+        raise CheckpointError(f"{path}: holds a {type(record).__name__}, not a run's config")
+    return record
+
+
 def refuse_resume_on_other_data(out: Path, path: Path, sha256: str) -> None:
     """A resumed run must go on with the file it started on: the same path can hold another build (a new machine
     rebuilds the dataset, and builds differ between CPUs)."""
-    started_on = started_on_other_file(out, sha256)
-    if started_on:
+    started_on = run_record(out).get("dataset_sha256")
+    if started_on and started_on != sha256:
         fail(f"{out} started on a file of sha256 {started_on}..., and {path} is {sha256}...: resuming would train "
              f"on two datasets; put the run's own file there or start a new run")
+
+
+def as_option(name: str, value) -> str:
+    if isinstance(value, bool):
+        return flag(name) if value else f"--no-{name.replace('_', '-')}"
+    return f"{flag(name)} {value}"
+
+
+def same_path(given: str | None, saved: str | None) -> bool:
+    return given is not None and saved is not None and Path(given).resolve() == Path(saved).resolve()
+
+
+def changed_options(args: argparse.Namespace, saved: dict, honoured: tuple[str, ...]) -> list[str]:
+    """The options on the command line, but for the `honoured` ones, whose values are not the run's, as text."""
+    changed = []
+    for name, was in saved.items():
+        if name not in args.given or name in honoured:
+            continue
+        value = getattr(args, name)
+        if not (same_path(value, was) if name in ("out", "dataset") else value == was):
+            changed.append(f"{as_option(name, value)} (the run's: {was})")
+    if "method" in args.given and args.method != saved.get("learner"):
+        changed.insert(0, f"--method {args.method} (the run's: {saved.get('learner')})")
+    return changed
 
 
 # ----------------------------------------------------------------------------------------------
@@ -296,36 +462,43 @@ def make_env_cost_q(cost_critic, obs_mean: np.ndarray, obs_std: np.ndarray,
     return EnvCostQ(cost_critic.net, ObservationNormalizer(obs_mean, obs_std, device))
 
 
-def policy_from_checkpoint(method: Method, state: dict, device: str):
-    cfg = method.config(**state["config"])
+def policy_from_checkpoint(method: Method, state: dict, device: str, path: Path):
+    cfg = saved_config(method.config, state, path)
     actor = method.backbones[cfg.backbone].actor_class(*checkpoint_dims(state), cfg.hidden).to(device)
     try:
         actor.load_state_dict(state["actor"])
-    except RuntimeError:  # osrl_baselines.py's runs keep OSRL's own networks, which need the run's data to rebuild
-        raise ValueError(f"it holds a {cfg.learner} policy, not one of carl.py's or baselines.py's actors; an OSRL "
-                         f"run's scores are in its eval.json and progress.csv") from None
+    except RuntimeError as err:  # osrl_baselines.py's runs keep OSRL's own networks, which need the data to rebuild
+        if script_of(cfg.learner) == "osrl_baselines.py":
+            raise CheckpointError(f"{path}: it holds a {cfg.learner} policy, not one of carl.py's or baselines.py's "
+                                  f"actors; an OSRL run's scores are in its eval.json and progress.csv") from None
+        raise CheckpointError(f"{path}: its actor does not fit the run's config, a damaged checkpoint "
+                              f"({one_line(err)})") from None
     action_range = state.get("action_range")  # (low, high) of custom data's actions, else None
     return make_policy(actor, state["obs_mean"], state["obs_std"], torch.device(device),
                        None if action_range is None else ActionRange(*action_range))
 
 
-def cost_critic_from_checkpoint(method: Method, state: dict, device: str):
+def cost_critic_from_checkpoint(method: Method, state: dict, device: str, path: Path):
     """The run's cost critic Q_c, rebuilt to be evaluated; None for a learner without one (BC-Safe, --no-cost,
     OSRL's)."""
-    cfg, saved = method.config(**state["config"]), state["learner"].get("cost_critic")
+    learner = state.get("learner")
+    saved = learner.get("cost_critic") if isinstance(learner, dict) else None
     if saved is None:
         return None
+    cfg = saved_config(method.config, state, path)
     cost_critic = method.cost_critic(*checkpoint_dims(state), cfg, torch.device(device), q_max=math.inf)  # no FQE
-    cost_critic.net.load_state_dict(saved)
+    try:
+        cost_critic.net.load_state_dict(saved)
+    except RuntimeError as err:
+        raise CheckpointError(f"{path}: its cost critic does not fit the run's config, a damaged checkpoint "
+                              f"({one_line(err)})") from None
     return cost_critic
 
 
 def load_policy(method: Method, checkpoint: str | Path, device: str = "cpu"):
-    """carl.load_policy: the policy a checkpoint holds, acting on the env's raw observations."""
-    try:
-        return policy_from_checkpoint(method, load_checkpoint(Path(checkpoint)), device)
-    except ValueError as err:
-        raise ValueError(f"{checkpoint}: {err}") from None
+    """carl.load_policy: the policy a checkpoint holds, acting on the env's raw observations; CheckpointError (a
+    ValueError and a DataError) in one line where the file is missing, damaged or not this project's."""
+    return policy_from_checkpoint(method, load_checkpoint(Path(checkpoint)), device, Path(checkpoint))
 
 
 def data_estimate(method: Method, state: dict, cfg, policy, cost_critic, path: str | None,
@@ -334,13 +507,11 @@ def data_estimate(method: Method, state: dict, cfg, policy, cost_critic, path: s
     custom data, checked against the policy's sizes); {} without a cost critic or a file."""
     if cost_critic is None or path is None:
         return {}
-    try:
-        data = load_dataset(path, task)
-    except DataError as err:
-        fail(str(err))
+    data = load_dataset(path, task)
     obs_dim = checkpoint_dims(state)[0]
     if data["observations"].shape[1] != obs_dim:
-        fail(f"{path}: observations of {data['observations'].shape[1]} dimensions, and the policy's are {obs_dim}")
+        raise DataError(f"{path}: observations of {data['observations'].shape[1]} dimensions, and the policy's are "
+                        f"{obs_dim}")
     first_obs = policy.normalize(data["observations"][episode_starts(data)])
     if task is not None:
         horizon = task.max_steps
@@ -349,35 +520,76 @@ def data_estimate(method: Method, state: dict, cfg, policy, cost_critic, path: s
     return method.offline_cost_estimate(cost_critic, policy.actor, first_obs, method.relabel_budget(cfg, horizon))
 
 
+def eval_config(method: Method, args: argparse.Namespace, state: dict, path: Path):
+    """The run's config, with what --eval-only honours of the command line (said in one line where the cost limit
+    changes); the training options are refused where they differ from the run's."""
+    saved = state["config"]
+    changed = changed_options(args, saved, HONOURED_ON_EVAL)
+    if changed:
+        fail(f"--eval-only scores the policy as the run trained it, and cannot change {', '.join(changed)}; it "
+             f"reads only --cost-limit, --eval-episodes, --eval-workers, --dataset, --device and --threads")
+    changes = {"device": args.device, "eval_episodes": args.eval_episodes, "eval_workers": args.eval_workers}
+    if args.cost_limit is not None and args.cost_limit != saved.get("cost_limit"):
+        changes["cost_limit"] = args.cost_limit
+        print(f"note: scored at --cost-limit {args.cost_limit:g}, not the run's {saved.get('cost_limit')}: the "
+              f"normalized cost, the safe verdict and the estimate's budget are at the new kappa; the policy was "
+              f"trained for the run's", file=sys.stderr)
+    return saved_config(method.config, state, path, **changes)
+
+
+def estimate_file(args: argparse.Namespace, cfg, cost_critic, task: Task | None) -> str | None:
+    """The file whose first states the estimate is at: --dataset's, else the run's own where it is here."""
+    if args.dataset or cost_critic is None:
+        return args.dataset
+    if cfg.dataset and Path(cfg.dataset).is_file():
+        return cfg.dataset
+    if task is not None and cfg.dataset:  # custom data cannot go on without it: eval_only says so
+        print(f"note: {cfg.dataset}, the run's data file, is not here: no estimate at its first states "
+              f"(--dataset FILE gives one)", file=sys.stderr)
+    return None
+
+
 def eval_only(method: Method, args: argparse.Namespace) -> None:
-    state = load_checkpoint(Path(args.checkpoint))
-    cfg = method.config(**(state["config"] | {"device": args.device, "eval_episodes": args.eval_episodes,
-                                              "eval_workers": args.eval_workers}))
+    path = Path(args.checkpoint)
+    state = load_checkpoint(path)
+    cfg = eval_config(method, args, state, path)
+    use_threads(args.threads)
     task = None if cfg.task == CUSTOM else get_task(cfg.task)
     if task is None and args.video:
         fail(f"--video: a run on {CUSTOM} data has no env to play an episode in")
     if task is not None and env_missing(task):
         fail(env_missing(task))
-    try:
-        policy = policy_from_checkpoint(method, state, args.device)
-    except ValueError as err:
-        fail(f"{args.checkpoint}: {err}")
-    cost_critic = cost_critic_from_checkpoint(method, state, args.device)  # for the Monte-Carlo check of FQE
-    own_file = cfg.dataset if cfg.dataset and Path(cfg.dataset).is_file() else None  # not there on another machine
-    result = data_estimate(method, state, cfg, policy, cost_critic, args.dataset or own_file, task)
+    policy = policy_from_checkpoint(method, state, args.device, path)
+    cost_critic = cost_critic_from_checkpoint(method, state, args.device, path)  # for the Monte-Carlo check of FQE
+    data_file = estimate_file(args, cfg, cost_critic, task)
+    result = data_estimate(method, state, cfg, policy, cost_critic, data_file, task)
     if task is None:
         if not result:
             fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on, and its estimate needs "
-                 f"a cost critic and a data file (--dataset FILE)")
+                 f"a cost critic and a data file (--dataset FILE; the run's, {cfg.dataset}, is not here)")
     else:
         cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
         cost_q = EnvCostQ(cost_critic.net, policy.normalize) if cost_critic is not None else None
         result |= method.evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6,
                                   cost_q=cost_q, gamma=cfg.gamma, workers=cfg.eval_workers)
     print(json.dumps(result))
+    if note := monte_carlo_note(result, cfg.gamma, task.max_steps if task else 0):
+        print(note, file=sys.stderr)
     if args.video:
         save_video(policy, task, cfg.seed + 10**6, args.video)
     print(summary_line(cfg, result))
+
+
+def monte_carlo_note(result: dict, gamma: float, horizon: int) -> str | None:
+    """How to read the Monte-Carlo check of FQE: Q_c is an infinite-horizon value (FQE bootstraps through
+    timeouts), the collected cost stops at the episode's end, so the two differ even for an exact critic."""
+    if "mc_cost_q" not in result:
+        return None
+    truncated = gamma * (1 - gamma ** horizon) / (1 - gamma)  # sum over t < T of gamma^(T - t), the lost tail
+    return (f"note: mc_cost_q is Q_c, a discounted cost over an unending future, and mc_cost_return the discounted "
+            f"cost collected up to the episode's end (T = {horizon}): for a constant per-step cost an exact critic "
+            f"reads {horizon / (horizon - truncated):.2f} times it ({1 / (1 - gamma ** horizon):.2f} times at the "
+            f"first states, mc_start_*), which is not over-estimation")
 
 
 def save_video(policy, task: Task, seed: int, path: str) -> None:
@@ -417,27 +629,77 @@ def default_out(cfg) -> Path:
 
 
 def new_run_config(config: type, args: argparse.Namespace, learners: dict):
-    """The command line's config and the run's directory, which must not hold a run yet."""
+    """The command line's config and the run's directory, which must not hold a run yet and must be writable."""
     cfg = config_from_args(config, args, getattr(args, "method", next(iter(learners))))
     out = Path(cfg.out or default_out(cfg))
     if (out / "checkpoint.pt").exists():
         fail(f"{out} already holds a run; continue it with --resume {out} or choose another --out")
+    if problem := out_problem(out):
+        fail(f"--out {problem}")
     return cfg, out
 
 
-def resumed_config(config: type, args: argparse.Namespace):
-    """The run's own settings, but for where it runs (device, threads) and --steps; and its checkpoint."""
+def resumed_config(method: Method, args: argparse.Namespace, learners: dict):
+    """The run's own settings, but for --steps (which may extend it), --threads and --device (default: the run's);
+    and its checkpoint. Every other option given is refused where it differs from the run's."""
     out = Path(args.resume)
     if not (out / "checkpoint.pt").is_file():
         fail(f"{out}: no checkpoint.pt to resume from")
-    state = load_checkpoint(out / "checkpoint.pt")
-    if args.steps is not None and args.steps < state["step"]:
-        fail(f"--steps {args.steps} is below the {state['step']} updates {out} has done; --resume may extend a "
-             f"run, not shorten it")
+    if problem := out_problem(out):
+        fail(f"--resume {problem}")
+    state = load_checkpoint(out / "checkpoint.pt", RESUME_KEYS)
+    saved_config(method.config, state, out / "checkpoint.pt")  # a config of another version is refused here
+    run_record(out)  # and a damaged config.json, before any data is read
     saved = state["config"]
-    cfg = config(**(saved | {"device": args.device, "steps": args.steps or saved["steps"],
-                             "threads": args.threads or saved["threads"]}))
+    learner = saved.get("learner", "carl")
+    if learner not in learners:
+        fail(f"{out} is a run of {learner}, which {script_of(learner)} trains: resume it with "
+             f"python {script_of(learner)} --resume {out}")
+    dataset = resumed_dataset(args, saved, out)
+    changed = changed_options(args, saved | {"out": str(out), "dataset": dataset}, HONOURED_ON_RESUME)
+    if changed:
+        fail(f"--resume {out} goes on with the run's own settings, and cannot change {', '.join(changed)}; start "
+             f"a new run (another --out) for those")
+    steps = resumed_steps(method, args, state, out)
+    device = args.device if "device" in args.given else resumed_device(saved["device"], out)
+    cfg = saved_config(method.config, state, out / "checkpoint.pt", device=device, steps=steps, dataset=dataset,
+                       threads=args.threads or saved["threads"])
     return cfg, out, state
+
+
+def resumed_dataset(args: argparse.Namespace, saved: dict, out: Path) -> str | None:
+    """The run's data file; --dataset's where the run's is not there any more (moved, or another machine: its
+    sha256 is checked against the run's)."""
+    was = saved.get("dataset")
+    if args.dataset is None or (was is not None and Path(was).is_file()):
+        return was
+    return str(Path(args.dataset).resolve())
+
+
+def resumed_steps(method: Method, args: argparse.Namespace, state: dict, out: Path) -> int:
+    saved = state["config"]
+    steps = saved["steps"] if args.steps is None else args.steps
+    if steps < state["step"]:
+        fail(f"--steps {steps} is below the {state['step']} updates {out} has done; --resume may extend a "
+             f"run, not shorten it")
+    fixed = getattr(method.backbones.get(saved.get("backbone")), "fixed_length", None)
+    if fixed and saved["steps"] is not None and steps > saved["steps"]:
+        fail(f"--steps {steps}: {fixed}, and {out}'s is {saved['steps']} updates: a longer run is a new run "
+             f"(another --out), not an extension")
+    return steps
+
+
+def resumed_device(saved: str, out: Path) -> str:
+    """The device the run was on, where torch sees it here."""
+    try:
+        kind = torch.device(saved).type
+    except RuntimeError:
+        raise CheckpointError(f"{out / 'checkpoint.pt'}: its config names the device {saved!r}, which torch does "
+                              f"not know") from None
+    if kind == "cuda" and not torch.cuda.is_available():
+        fail(f"{out} ran on {saved}, and torch sees no CUDA device here: resume it with --device cpu (its batches "
+             f"then come from a new random stream)")
+    return saved
 
 
 def use_threads(threads: int | None) -> None:
@@ -452,11 +714,29 @@ def use_threads(threads: int | None) -> None:
 
 def find_data(cfg, task: Task | None) -> tuple[Path, dict]:
     """The run's file (--dataset, else the task's, which may be built: collect.py) and its arrays."""
-    try:
-        path = Path(cfg.dataset) if cfg.dataset else find_dataset(cfg.task)
-        return path, load_dataset(path, task)
-    except DataError as err:
-        fail(str(err))
+    path = Path(cfg.dataset) if cfg.dataset else find_dataset(cfg.task)
+    return path, load_dataset(path, task)
+
+
+def prepared_run(method: Method, args: argparse.Namespace, learners: dict):
+    """The run to train, its folder, its file and that file's sha256: everything checked, nothing written yet."""
+    if args.resume:
+        cfg, out, state = resumed_config(method, args, learners)
+    else:
+        (cfg, out), state = new_run_config(method.config, args, learners), None
+    use_threads(cfg.threads)
+    task = None if cfg.task == CUSTOM else get_task(cfg.task)  # custom data defines its task (build_run)
+    if task is not None and env_missing(task):  # before any data is built or loaded: training evaluates on the env
+        fail(env_missing(task))
+    path, data = find_data(cfg, task)
+    sha256 = file_sha256(path)[:12]
+    if state is not None:
+        refuse_resume_on_other_data(out, path, sha256)
+    cfg.dataset = str(path.resolve())  # a resume or --eval-only from another folder finds it
+    run = method.build_run(cfg, data, learners)
+    if state is not None:
+        restore(run, state, out / "checkpoint.pt")
+    return run, out, path, sha256
 
 
 def main(method: Method, argv: list[str] | None, learners: dict, description: str,
@@ -471,30 +751,22 @@ def main(method: Method, argv: list[str] | None, learners: dict, description: st
         except KeyboardInterrupt:
             print("\ninterrupted; the evaluation did not finish and wrote nothing", file=sys.stderr)
             raise SystemExit(130)
-    if args.resume:
-        cfg, out, state = resumed_config(method.config, args)
-    else:
-        (cfg, out), state = new_run_config(method.config, args, learners), None
-    use_threads(cfg.threads)
-    task = None if cfg.task == CUSTOM else get_task(cfg.task)  # custom data defines its task (build_run)
-    if task is not None and env_missing(task):  # before any data is built or loaded: training evaluates on the env
-        fail(env_missing(task))
-    path, data = find_data(cfg, task)
-    sha256 = file_sha256(path)[:12]
-    if state is not None:
-        refuse_resume_on_other_data(out, path, sha256)
-    out.mkdir(parents=True, exist_ok=True)
-    cfg.dataset = str(path)
+        except (DataError, ValueError) as err:  # CheckpointError is both
+            fail(str(err))
     try:
-        run = method.build_run(cfg, data, learners)
-    except ValueError as err:
+        run, out, path, sha256 = prepared_run(method, args, learners)
+    except (DataError, ValueError) as err:
         fail(str(err))
+    cfg = run.cfg
+    out.mkdir(parents=True, exist_ok=True)
     write_json(dataclasses.asdict(cfg) | {"dataset_sha256": sha256, "machine": reproducible.describe()},
                out / "config.json")
-    if state is not None:
-        restore(run, state)
     describe_start(run, path, out)
-    result = method.train(run, out)
+    try:
+        result = method.train(run, out)
+    except FloatingPointError as err:  # a loss turned NaN or inf: the run stops, its last checkpoint kept
+        print(f"{Path(sys.argv[0]).name or 'carl.py'}: error: {err}", file=sys.stderr)
+        raise SystemExit(1)
     write_json(result | {"task": cfg.task, "seed": cfg.seed, "steps": run.step, "cost_limit": cfg.cost_limit},
                out / "eval.json")
     plot_progress(out / "progress.csv", out / "training.png", f"{cfg.task} seed {cfg.seed}, {cfg.learner}: "

@@ -246,6 +246,8 @@ def check_dataset(data: dict[str, np.ndarray], task: Task | None, path: Path) ->
     for key in ("observations", "actions"):
         if task is None and data[key].ndim != 2:
             raise DataError(f"{path}: {key} has shape {data[key].shape}, expected (transitions, dimensions)")
+        if task is None and data[key].shape[1] == 0:
+            raise DataError(f"{path}: {key} have 0 columns: nothing to learn a policy from")
     obs_dim, act_dim = (task.obs_dim, task.act_dim) if task else (data["observations"].shape[1],
                                                                   data["actions"].shape[1])
     expected = {"observations": (n, obs_dim), "next_observations": (n, obs_dim),
