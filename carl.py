@@ -735,7 +735,8 @@ def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, Lear
     torch.manual_seed(cfg.seed)
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
     if cfg.learner not in learners:
-        raise ValueError(f"unknown learner {cfg.learner!r} here ({carl_run.script_of(cfg.learner)} trains it)")
+        script = carl_run.script_of(cfg.learner)
+        raise ValueError(f"unknown learner {cfg.learner!r}" + (f" here: {script} trains it" if script else ""))
     action_range = None if task.has_env else ActionRange.of(data["actions"])
     if action_range is not None:
         data = data | {"actions": action_range.to_unit(data["actions"])}

@@ -96,8 +96,9 @@ class CheckpointError(DataError, ValueError):
     """A checkpoint or run folder that cannot be used; the message names it and the problem, in one line."""
 
 
-def script_of(learner: str) -> str:
-    return LEARNER_SCRIPTS.get(learner, "the script that trained it")
+def script_of(learner: str) -> str | None:
+    """The script that trains the learner; None for a name none of them knows."""
+    return LEARNER_SCRIPTS.get(learner)
 
 
 def flag(name: str) -> str:
@@ -129,11 +130,16 @@ def add_config_options(parser: argparse.ArgumentParser, config: type, learners: 
 def add_run_options(parser: argparse.ArgumentParser) -> None:
     group = parser.add_argument_group("resume and eval-only")
     group.add_argument("--resume", metavar="DIR",
-                       help="continue the run in DIR from its checkpoint with its saved settings (--steps may "
-                            "extend it; --device and --threads are this command's)")
+                       help="continue the run in DIR from its checkpoint with its saved settings: --steps may "
+                            "extend it (not an IQL run), --threads is this command's, --device defaults to the "
+                            "run's; any other option that differs from the run's is refused")
     group.add_argument("--eval-only", action="store_true",
                        help="evaluate --checkpoint and exit; with the cost critic's estimate at the first states of "
-                            "--dataset FILE, else of the run's own file (custom data: the estimate alone)")
+                            "--dataset FILE, else of the run's own file (custom data: the estimate alone); reads "
+                            "--cost-limit (scores and budget at that kappa), --eval-episodes, --eval-workers, "
+                            "--device, --threads, and refuses training options that differ from the run's. "
+                            "mc_cost_q (Q_c, an unending future) reads above mc_cost_return (cut at the episode's "
+                            "end) even for an exact critic: 1.75 times for a constant cost at T = 200")
     group.add_argument("--checkpoint", metavar="PATH", help="checkpoint for --eval-only")
     group.add_argument("--video", metavar="GIF",
                        help="with --eval-only: also save the first evaluation episode as an animated GIF (Bullet "
@@ -201,7 +207,7 @@ def contradiction(args: argparse.Namespace, unused: tuple[str, ...]) -> str | No
     if args.eval_only and not args.checkpoint:
         return "--eval-only needs --checkpoint PATH"
     if args.checkpoint and not args.eval_only:
-        return f"--checkpoint is read by --eval-only only (a run resumes from its folder: --resume DIR)"
+        return "--checkpoint is read by --eval-only only (a run resumes from its folder: --resume DIR)"
     if args.video and not args.eval_only:
         return "--video needs --eval-only --checkpoint PATH"
     ignored = [flag(name) if not isinstance(getattr(args, name), bool) else as_option(name, getattr(args, name))
@@ -217,7 +223,7 @@ def video_problem(path: Path) -> str | None:
     if not folder.is_dir():
         return "no such folder to write it in"
     if path.is_dir():
-        return "is a directory"
+        return "it is a directory"
     if not os.access(folder, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
         return f"{folder if not path.exists() else path} is not writable"
     return None
@@ -322,7 +328,7 @@ def load_checkpoint(path: Path, needs: tuple[str, ...] = POLICY_KEYS) -> dict:
     except Exception as err:
         raise CheckpointError(f"{path}: not a readable checkpoint ({type(err).__name__}: {one_line(err)})") from None
     if not isinstance(state, dict) or not isinstance(state.get("config"), dict):
-        what = f"a dict without a run's config" if isinstance(state, dict) else f"a {type(state).__name__}"
+        what = "a dict without a run's config" if isinstance(state, dict) else f"a {type(state).__name__}"
         raise CheckpointError(f"{path}: holds {what}, not a checkpoint of carl.py's, baselines.py's or "
                               f"osrl_baselines.py's")
     missing = [key for key in (*POLICY_KEYS, *needs) if key not in state]
@@ -565,8 +571,9 @@ def eval_only(method: Method, args: argparse.Namespace) -> None:
     result = data_estimate(method, state, cfg, policy, cost_critic, data_file, task)
     if task is None:
         if not result:
+            gone = f"; the run's, {cfg.dataset}, is not here" if cost_critic is not None and not data_file else ""
             fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on, and its estimate needs "
-                 f"a cost critic and a data file (--dataset FILE; the run's, {cfg.dataset}, is not here)")
+                 f"a cost critic and a data file (--dataset FILE{gone})")
     else:
         cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
         cost_q = EnvCostQ(cost_critic.net, policy.normalize) if cost_critic is not None else None
@@ -653,15 +660,16 @@ def resumed_config(method: Method, args: argparse.Namespace, learners: dict):
     saved = state["config"]
     learner = saved.get("learner", "carl")
     if learner not in learners:
-        fail(f"{out} is a run of {learner}, which {script_of(learner)} trains: resume it with "
-             f"python {script_of(learner)} --resume {out}")
+        script = script_of(learner)
+        fail(f"{out} is a run of {learner}, which {script} trains: resume it with python {script} --resume {out}"
+             if script else f"{out} is a run of {learner}, a learner none of this project's scripts has")
     dataset = resumed_dataset(args, saved, out)
     changed = changed_options(args, saved | {"out": str(out), "dataset": dataset}, HONOURED_ON_RESUME)
     if changed:
         fail(f"--resume {out} goes on with the run's own settings, and cannot change {', '.join(changed)}; start "
              f"a new run (another --out) for those")
     steps = resumed_steps(method, args, state, out)
-    device = args.device if "device" in args.given else resumed_device(saved["device"], out)
+    device = resumed_device(saved["device"], args.device if "device" in args.given else None, out)
     cfg = saved_config(method.config, state, out / "checkpoint.pt", device=device, steps=steps, dataset=dataset,
                        threads=args.threads or saved["threads"])
     return cfg, out, state
@@ -689,13 +697,15 @@ def resumed_steps(method: Method, args: argparse.Namespace, state: dict, out: Pa
     return steps
 
 
-def resumed_device(saved: str, out: Path) -> str:
-    """The device the run was on, where torch sees it here."""
+def resumed_device(saved: str, given: str | None, out: Path) -> str:
+    """--device's where given, else the device the run was on, where torch sees it here."""
     try:
         kind = torch.device(saved).type
     except RuntimeError:
         raise CheckpointError(f"{out / 'checkpoint.pt'}: its config names the device {saved!r}, which torch does "
                               f"not know") from None
+    if given is not None:
+        return given
     if kind == "cuda" and not torch.cuda.is_available():
         fail(f"{out} ran on {saved}, and torch sees no CUDA device here: resume it with --device cpu (its batches "
              f"then come from a new random stream)")

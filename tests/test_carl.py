@@ -533,7 +533,8 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
                    "--video", str(tmp_path / "episode.gif")])
     captured = capsys.readouterr()
     assert stop.value.code == 2 and json.loads(captured.out)["episodes"] == 1
-    assert captured.err.count("\n") == 1 and "could not be rendered" in captured.err and "MUJOCO_GL" in captured.err
+    failed = [line for line in captured.err.splitlines() if not line.startswith("note: mc_cost_q")]  # the check's
+    assert len(failed) == 1 and "could not be rendered" in failed[0] and "MUJOCO_GL" in failed[0]
 
 
 def small_env_policy(task: world.Task, seed: int = 0):
