@@ -1125,7 +1125,12 @@ def fqe_check_table(root: Path, task: str, cost_limit: float, every: int = 20_00
                          f"{float(r['norm_reward_mean']):.2f} | {float(r['norm_cost_mean']):.2f} | "
                          f"{float(r['mc_cost_q']):.1f} vs {float(r['mc_cost_return']):.1f} | "
                          f"{optional_cell(r, 'q', '.0f')} | {optional_cell(r, 'bc_lambda', '.3g')} |")
-    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
+    horizon, gamma = world.TASKS[task].max_steps, 0.99
+    exact = horizon / (horizon - gamma * (1 - gamma ** horizon) / (1 - gamma))
+    note = (f"MC: Q_c(s, π(s)) is a discounted cost over an unending future (FQE bootstraps through timeouts), the "
+            f"collected figure the discounted cost up to the episode's end (T = {horizon}): for a constant per-step "
+            f"cost an exact critic reads {exact:.2f} times the collected figure, which is not over-estimation.")
+    return "\n".join(lines + ["", note]) + "\n" if len(lines) > 2 else ""
 
 
 def plot_fqe_check(root: Path, task: str, cost_limit: float, plt) -> None:

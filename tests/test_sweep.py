@@ -142,9 +142,10 @@ def test_fqe_check_table_leaves_a_window_without_backbone_steps_blank(tmp_path):
         writer.writeheader()
         writer.writerow(dict(zip(fields, [7500, "", 23.5, 0.0, 1.0, 0.60, 17.2, 30.3, 36.2, ""])))
         writer.writerow(dict(zip(fields, [15000, 68.7, 18.5, 0.0, 0.9, 0.2, 0.0, 20.0, 0.0, 0.0125])))
-    rows = sweep.fqe_check_table(tmp_path, "BallRun", 5.0, every=7500).splitlines()[2:]
+    *rows, _, note = sweep.fqe_check_table(tmp_path, "BallRun", 5.0, every=7500).splitlines()[2:]
     assert rows == ["| HardFilter seed30 | 7k | 23.5 | 0% | 100% | 0.60 | 17.20 | 30.3 vs 36.2 |  |  |",
                     "| HardFilter seed30 | 15k | 18.5 | 0% | 90% | 0.20 | 0.00 | 20.0 vs 0.0 | 69 | 0.0125 |"]
+    assert "(T = 100)" in note and "reads 2.69 times the collected figure" in note  # BallRun: 100 / (100 - 62.8)
 
 
 def row(method, reward, cost, seed=10):
