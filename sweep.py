@@ -51,7 +51,7 @@ PRESETS = {
     "cpu": {"args": ["--batch-size", "256", "--eval-episodes", "10", "--eval-every", "2500", "--log-every", "500",
                      "--checkpoint-every", "2500"], "steps": 15_000, "seeds": [10, 20, 30], "mk": 2500},
     # the paper's budget (200k/300k updates at batch 512, 20 episodes) with the FQE check logged every 1k updates;
-    # two seeds, sized for a few runs on this machine (issue: the cost critic's drift shows only past ~50k updates)
+    # two seeds, sized for a few runs on a 2-core machine (the cost critic's drift shows only past ~50k updates)
     "long": {"args": ["--batch-size", "512", "--eval-episodes", "20", "--eval-every", "10000", "--log-every", "1000",
                       "--checkpoint-every", "10000"], "steps": None, "seeds": [10, 20], "mk": 10_000},
     # a few seconds per run; for the tests
@@ -849,7 +849,7 @@ BUDGET_METHODS = ("CARL-discounted", "BC-Safe", "TD3-BC-Lag")  # the budget tabl
 
 
 def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tuple, str] | None = None) -> str:
-    """Issue 25's table in the paper's Table 1 layout: per task, CARL at this sweep's budget beside its verdict
+    """The paper-budget table in the paper's Table 1 layout: per task, CARL at this sweep's budget beside its verdict
     at the short budget of `short_rows` (did the budget change it? on the same dataset file, by sha256?), then the
     BUDGET_METHODS at this budget; beside each method at this budget, `unsafe_evals[task, method]` says how many
     of its evaluations during training were unsafe (unsafe_evaluations).

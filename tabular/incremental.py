@@ -1,4 +1,4 @@
-"""The small-step CARL iteration (issue #14): carl.py's M = K = 1 with step sizes, on finite CMDPs.
+"""The small-step CARL iteration: carl.py's M = K = 1 with step sizes, on finite CMDPs.
 
 carl.py's M = K = 1 does not switch policies. Each iteration moves the cost critic by one SGD
 step, the backbone's reward critic by one SGD step and its actor by one small gradient step. The
