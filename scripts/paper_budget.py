@@ -40,9 +40,12 @@ is reported with its last output line and not retried until the next start, and 
     mkdir -p logs && nohup python scripts/paper_budget.py --carry inflight > logs/paper_budget.log 2>&1 &
     python scripts/paper_budget.py --dry-run        # the runs still to do, in order, and about how long
 
-Report the finished runs and copy them into the repo (and the same with --preset cpu for bench_runs/cpu_osrl):
+Copy the finished runs into the repo, then report on all of the committed ones there (a new machine's
+bench_runs/ holds only its own runs, so the first command's reports are partial; the second writes them whole):
     python sweep.py --report --preset paper --out bench_runs/paper --export docs/results/paper
-then the README's merges (its commands) and `python scripts/readme_tables.py` to put the tables into the README.
+    python sweep.py --report --preset paper --out docs/results/paper --short docs/results/cpu_2026-12-16/results.csv
+(and the same with --preset cpu for bench_runs/cpu_osrl), then the merges of docs/results.md (its commands) and
+`python scripts/readme_tables.py` to put the tables into the README and docs/results.md.
 """
 from __future__ import annotations
 
