@@ -23,10 +23,11 @@ PINS = {
     "ATEN_CPU_CAPABILITY": ("avx2", "torch"),  # ATen's vectorized kernels
     "ONEDNN_MAX_CPU_ISA": ("AVX2", "torch"),  # oneDNN's JIT kernels
     "OPENBLAS_CORETYPE": ("Haswell", "numpy"),  # the OpenBLAS in numpy's and scipy's wheels
-    # numpy's SIMD dispatch: every AVX-512 target it was built with (numpy 1.26 ignores names it does not know)
+    # numpy's SIMD dispatch: numpy 1.26's AVX-512 targets (a name it does not dispatch makes it warn)
     "NPY_DISABLE_CPU_FEATURES": ("AVX512F AVX512CD AVX512_KNL AVX512_KNM AVX512_SKX AVX512_CLX AVX512_CNL "
-                                 "AVX512_ICL AVX512_SPR AVX512_FP16", "numpy"),
+                                 "AVX512_ICL", "numpy"),
 }
+NEEDED_ONLY_WITH = {"NPY_DISABLE_CPU_FEATURES": "avx512f"}  # without AVX-512 numpy has nothing to disable
 FLAGS_THAT_MATTER = ("avx2", "fma", "avx512f", "avx512_bf16", "avx512_vnni", "amx_tile", "amx_bf16")
 
 
@@ -55,11 +56,17 @@ def pin() -> dict[str, str]:
     if os.environ.get("CARL_CPU_PINS", "1") == "0" or "avx2" not in cpu()["flags"]:
         return {}
     in_force = {}
-    for name, (value, module) in PINS.items():
+    for name, (value, module) in applicable_pins().items():
         if module in sys.modules and name not in os.environ:
             continue  # too late: the library chose its kernels when it loaded
         in_force[name] = os.environ.setdefault(name, value)
     return in_force
+
+
+def applicable_pins() -> dict[str, tuple[str, str]]:
+    """The pins this CPU needs: all of them, but numpy's AVX-512 switch on a CPU without AVX-512."""
+    flags = cpu()["flags"]
+    return {name: pin for name, pin in PINS.items() if NEEDED_ONLY_WITH.get(name, "avx2") in flags}
 
 
 IN_FORCE = pin()
@@ -76,7 +83,7 @@ def warning() -> str | None:
         return "this CPU has no AVX2: builds and runs may give other bytes than the README's"
     if os.environ.get("CARL_CPU_PINS", "1") == "0":
         return "CARL_CPU_PINS=0: builds and runs may give other bytes than the README's"
-    missing = sorted(set(PINS) - set(IN_FORCE))
+    missing = sorted(set(applicable_pins()) - set(IN_FORCE))
     if missing:
         return f"not pinned ({', '.join(missing)}): builds and runs may give other bytes than the README's"
     return None

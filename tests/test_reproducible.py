@@ -134,7 +134,8 @@ def test_a_short_run_gives_the_recorded_numbers(reference, built, name, tmp_path
 
 def test_the_pins_are_in_force_on_an_avx2_cpu():
     if "avx2" in reproducible.cpu()["flags"]:
-        assert set(reproducible.IN_FORCE) == set(reproducible.PINS) and reproducible.warning() is None
+        assert set(reproducible.IN_FORCE) == set(reproducible.applicable_pins()) and reproducible.warning() is None
+        assert ("NPY_DISABLE_CPU_FEATURES" in reproducible.IN_FORCE) == ("avx512f" in reproducible.cpu()["flags"])
     else:
         assert reproducible.IN_FORCE == {} and "no AVX2" in reproducible.warning()
 
