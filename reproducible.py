@@ -4,7 +4,9 @@ numpy, torch (ATen, MKL, oneDNN) and OpenBLAS each pick their kernels by the CPU
 machine sums and multiplies floats in another order than an AVX2 one, and a dataset build or a training run drifts
 apart bit by bit. Each library reads one environment variable, once, when it loads; importing this module first
 (every script of the project does, before numpy or torch) sets them to the AVX2 paths where the CPU has AVX2 and
-the user has not set them already. Child processes (collect.py's learners, sweep.py's runs) inherit them.
+the user has not set them already. Child processes (collect.py's learners, sweep.py's runs) inherit them. The
+thread count is the other half: MKL splits its sums by thread, so the same bits need the same --threads (1 by
+default; collect.py's learners run one each).
 
 Compiled physics (pybullet, MuJoCo) and the C library's maths have no such switch; the byte-pinning test
 (tests/test_reproducible.py) is what says whether a CPU computes the same. CARL_CPU_PINS=0 turns the pins off.
