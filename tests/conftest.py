@@ -87,3 +87,16 @@ def sigint_as_in(shell: str):
     a background job (`cmd &` starts it with SIGINT ignored), whatever the test runner itself inherited."""
     disposition = signal.SIG_DFL if shell == "interactive" else signal.SIG_IGN
     return lambda: signal.signal(signal.SIGINT, disposition)
+
+
+def one_line(err: str) -> str:
+    """The one line a refused command wrote to stderr (fails if it wrote more or none)."""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def files_under(root: Path) -> dict[str, bytes | None]:
+    """Every path under `root` with its bytes (None for a folder): what a refused command must leave as it was."""
+    return {str(path.relative_to(root)): path.read_bytes() if path.is_file() else None
+            for path in sorted(root.rglob("*"))}

@@ -17,21 +17,9 @@ import carl
 import collect
 import offline_world as world
 import sweep
-from conftest import sigint_as_in, write_dataset
+from conftest import files_under, one_line, sigint_as_in, write_dataset
 
 EXPORTED_RUN = sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10"  # a finished run
-
-
-def one_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    return lines[0]
-
-
-def files_under(root: Path) -> dict[str, bytes | None]:
-    """Every path under `root` with its bytes (None for a folder): what a refused command must leave as it was."""
-    return {str(path.relative_to(root)): path.read_bytes() if path.is_file() else None
-            for path in sorted(root.rglob("*"))}
 
 
 def closed_port() -> int:

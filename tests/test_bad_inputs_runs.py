@@ -18,7 +18,7 @@ import carl
 import carl_run
 import offline_world as world
 import osrl_baselines
-from conftest import write_dataset
+from conftest import files_under, one_line, write_dataset
 
 CAR_RUN = world.TASKS["CarRun"]
 SMALL = ["--hidden", "32", "--batch-size", "64", "--log-every", "10", "--eval-episodes", "1", "--threads", "1",
@@ -26,17 +26,6 @@ SMALL = ["--hidden", "32", "--batch-size", "64", "--log-every", "10", "--eval-ep
 SCRIPTS = {"carl.py": carl.main, "baselines.py": baselines.main, "osrl_baselines.py": osrl_baselines.main}
 OSRL_MISSING = osrl_baselines.osrl_missing("cpq")
 OLD_CHECKPOINT = Path(__file__).with_name("data") / "checkpoint_2026-12-24_custom.pt"  # by the code of 2026-12-24
-
-
-def one_line(err: str) -> str:
-    lines = err.strip().splitlines()
-    assert len(lines) == 1, err
-    return lines[0]
-
-
-def files_under(root: Path) -> dict[str, bytes | None]:
-    return {str(path.relative_to(root)): path.read_bytes() if path.is_file() else None
-            for path in sorted(root.rglob("*"))}
 
 
 def refused(main, argv: list[str], capsys, code: int = 2) -> str:
