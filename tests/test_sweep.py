@@ -31,8 +31,9 @@ def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
     assert "| CarRun | 1 | ✓" in safety and "(204 .. 575) |" in safety
     for name in ("learning_curves_CarRun.png", "cost_limits_CarRun.png", "episodes_CarRun.png"):
         assert (out / name).stat().st_size > 1000
-    fqe_rows = (out / "fqe_check_CarRun.md").read_text().splitlines()[2:]  # CARL's runs: one row, the last eval
+    *fqe_rows, _, note = (out / "fqe_check_CarRun.md").read_text().splitlines()[2:]  # CARL's runs: the last eval
     assert sorted(r.split(" | ")[0] for r in fqe_rows) == ["| CARL seed10", "| CARL-unsafe-data seed10"]
+    assert note.startswith("MC: ") and "(T = 200)" in note
     unsafe_file = out / "CarRun" / "data" / "unsafe_kappa5.hdf5"
     unsafe = world.load_dataset(unsafe_file, world.TASKS["CarRun"])
     assert all(unsafe["costs"][a:b].sum() > 5 for a, b in world.episode_bounds(unsafe))
