@@ -100,3 +100,12 @@ def files_under(root: Path) -> dict[str, bytes | None]:
     """Every path under `root` with its bytes (None for a folder): what a refused command must leave as it was."""
     return {str(path.relative_to(root)): path.read_bytes() if path.is_file() else None
             for path in sorted(root.rglob("*"))}
+
+
+def read_only_folder(tmp_path: Path, monkeypatch) -> Path:
+    """A folder without write permission; root may write there anyway, so the checks are told they may not."""
+    folder = tmp_path / "read-only"
+    folder.mkdir(mode=0o555)
+    access = os.access
+    monkeypatch.setattr(os, "access", lambda path, mode: Path(path) != folder and access(path, mode))
+    return folder

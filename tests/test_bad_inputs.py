@@ -17,7 +17,7 @@ import carl
 import collect
 import offline_world as world
 import sweep
-from conftest import files_under, one_line, sigint_as_in, write_dataset
+from conftest import files_under, one_line, read_only_folder, sigint_as_in, write_dataset
 
 EXPORTED_RUN = sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10"  # a finished run
 
@@ -45,12 +45,7 @@ def inside_a_file(tmp_path: Path, monkeypatch) -> Path:
 
 
 def in_a_read_only_folder(tmp_path: Path, monkeypatch) -> Path:
-    """A folder without write permission; root may write there anyway, so the check is told it may not."""
-    folder = tmp_path / "read-only"
-    folder.mkdir(mode=0o555)
-    access = os.access
-    monkeypatch.setattr(os, "access", lambda path, mode: Path(path) != folder and access(path, mode))
-    return folder / "data.hdf5"
+    return read_only_folder(tmp_path, monkeypatch) / "data.hdf5"
 
 
 @pytest.mark.parametrize("make_out, problem", [(a_directory, "is a directory"),

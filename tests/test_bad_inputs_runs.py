@@ -18,7 +18,7 @@ import carl
 import carl_run
 import offline_world as world
 import osrl_baselines
-from conftest import files_under, one_line, write_dataset
+from conftest import files_under, one_line, read_only_folder, write_dataset
 
 CAR_RUN = world.TASKS["CarRun"]
 SMALL = ["--hidden", "32", "--batch-size", "64", "--log-every", "10", "--eval-episodes", "1", "--threads", "1",
@@ -80,12 +80,7 @@ def inside_a_file(tmp_path: Path, monkeypatch) -> Path:
 
 
 def in_a_read_only_folder(tmp_path: Path, monkeypatch) -> Path:
-    """A folder without write permission; root may write there anyway, so the check is told it may not."""
-    folder = tmp_path / "read-only"
-    folder.mkdir(mode=0o555)
-    access = os.access
-    monkeypatch.setattr(os, "access", lambda path, mode: Path(path) != folder and access(path, mode))
-    return folder / "run"
+    return read_only_folder(tmp_path, monkeypatch) / "run"
 
 
 @pytest.mark.parametrize("script", list(SCRIPTS))
