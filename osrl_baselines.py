@@ -36,12 +36,14 @@ import importlib.util
 import random
 import sys
 import types
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn as nn
 
 import carl
+import carl_run
 import offline_world as world
 
 INSTALL = "pip install --no-deps osrl-lib==0.1.0 fast-safe-rl==0.1.0 oapackage==2.7.21"
@@ -507,14 +509,24 @@ def chosen_method(argv: list[str]) -> str:
     return "osrl_baselines.py" if "--resume" in argv else next(iter(OSRL_LEARNERS))
 
 
+def resumed_learner(argv: list[str]) -> str | None:
+    """The learner the run folder of a --resume DIR names in its config.json; None where that cannot be read."""
+    folders = [argv[i + 1] for i, arg in enumerate(argv[:-1]) if arg == "--resume"]
+    folders += [arg.split("=", 1)[1] for arg in argv if arg.startswith("--resume=")]
+    try:
+        return carl_run.run_record(Path(folders[-1])).get("learner") if folders else None
+    except (carl_run.CheckpointError, OSError):
+        return None
+
+
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else list(argv)
     if not {"-h", "--help"} & set(argv):
         if "--eval-only" in argv:
             world.fail("--eval-only is carl.py's; an OSRL run's scores are in its eval.json and progress.csv")
         missing = osrl_missing(chosen_method(argv))
-        if missing:  # before any data is built or loaded
-            world.fail(missing)
+        if missing and resumed_learner(argv) in (None, *OSRL_LEARNERS):  # before any data is built or loaded
+            world.fail(missing)  # (a resumed run of another script is told which script trains it)
     carl.main(argv, learners=OSRL_LEARNERS, description=__doc__, unused=CARL_ONLY_OPTIONS)
 
 

@@ -224,6 +224,13 @@ def test_a_resume_by_another_script_names_the_one_that_trains_the_run(script, ru
     assert f"resume it with python {right} --resume" in line
 
 
+def test_a_resume_by_osrl_baselines_names_the_right_script_where_osrl_is_missing(runs, monkeypatch, capsys):
+    monkeypatch.setattr(osrl_baselines, "osrl_missing", lambda method: "OSRL is not installed")
+    line = refused(osrl_baselines.main, ["--resume", str(runs / "lag")], capsys)
+    assert f"resume it with python baselines.py --resume {runs / 'lag'}" in line
+    assert "OSRL is not installed" in refused(osrl_baselines.main, ["--method", "cpq"], capsys)
+
+
 def test_every_learner_is_named_with_the_script_that_trains_it():
     scripts = {name: "carl.py" for name in carl.LEARNERS} | {name: "baselines.py" for name in baselines.BASELINES}
     scripts |= {name: "osrl_baselines.py" for name in osrl_baselines.OSRL_LEARNERS}
