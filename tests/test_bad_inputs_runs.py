@@ -205,6 +205,17 @@ def test_a_resume_given_the_runs_own_values_goes_on(run, capsys):
     assert json.loads((run / "eval.json").read_text())["steps"] == 30
 
 
+def test_a_run_resumes_under_its_own_threshold_rule_when_the_default_changes(run, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(carl.Config.__dataclass_fields__["threshold"], "default", "discounted")
+    carl.main(["--dataset", str(tmp_path / "tiny.hdf5"), *SMALL, "--steps", "10", "--out", str(tmp_path / "new")])
+    assert json.loads((tmp_path / "new" / "config.json").read_text())["threshold"] == "discounted"
+    capsys.readouterr()
+    carl.main(["--resume", str(run), "--steps", "30"])
+    assert "Q_c budget 5.000," in capsys.readouterr().err  # kappa itself, the rule the run was started with
+    assert json.loads((run / "config.json").read_text())["threshold"] == "kappa"
+    assert json.loads((run / "eval.json").read_text())["steps"] == 30
+
+
 @pytest.mark.parametrize("script, run_of, right", [("baselines.py", "carl", "carl.py"),
                                                    ("osrl_baselines.py", "carl", "carl.py"),
                                                    ("carl.py", "lag", "baselines.py"),
