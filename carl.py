@@ -560,21 +560,10 @@ def make_carl(cfg: Config, task: Task, data: dict[str, np.ndarray], device: torc
     if cfg.no_cost:
         return PlainBackbone(backbone, cfg), data
     cost_critic = CostCritic(task.obs_dim, task.act_dim, cfg, device, cost_q_max(cfg, data["costs"]))
-    warn_if_carl_does_nothing(cfg, data, backbone.name)
+    carl_run.warn_if_carl_does_nothing(cfg, data, backbone.name)
     variant = HardFilterCARL if cfg.hard_filter else CARL
     return variant(backbone, cost_critic, cfg, relabel_budget(cfg, task.max_steps),
                    penalty_size(cfg, data["rewards"])), data
-
-
-def warn_if_carl_does_nothing(cfg: Config, data: dict[str, np.ndarray], backbone: str) -> None:
-    """Say in one line where the data leaves CARL nothing to do: no cost (Q_c is 0, nothing is above the budget)
-    or no reward (Eq. 5's -R_max is 0, so a relabel changes no reward)."""
-    if not data["costs"].any():
-        print(f"warning: every cost in the data is 0: Q_c is 0 and nothing is relabeled, so CARL is plain {backbone} "
-              f"on it (--no-cost)", file=sys.stderr)
-    elif not data["rewards"].any() and not cfg.hard_filter:
-        print("warning: every reward in the data is 0: Eq. 5's penalty -R_max is 0, so relabeling changes no reward "
-              "and CARL learns as its backbone alone would", file=sys.stderr)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -705,28 +694,10 @@ class Run:
                                    self.cfg.gamma, self.cfg.eval_workers)
 
 
-# past this, a critic's squared errors near float32's largest number (3.4e38) and its gradients' squares past it
-VALUE_LIMIT = 1e15
-
-
-def trainable_data_problem(cfg: Config, task: Task, data: dict[str, np.ndarray]) -> str | None:
-    """Why the networks cannot be trained on the data, in one line; None if they can."""
-    where = cfg.dataset or "the data"
-    if task.obs_dim == 0 or task.act_dim == 0:
-        return f"{where}: {'observations' if task.obs_dim == 0 else 'actions'} have 0 columns: nothing to learn from"
-    for key, name in (("rewards", "R_max"), ("costs", "c_max")):
-        largest = float(np.abs(data[key]).max())
-        if largest / (1 - cfg.gamma) > VALUE_LIMIT:
-            return (f"{where}: {key} reach {largest:.3g}, so values up to {name}/(1-gamma) = "
-                    f"{largest / (1 - cfg.gamma):.3g}: past {VALUE_LIMIT:g}, float32's squared errors overflow; "
-                    f"rescale the {key}")
-    return None
-
-
 def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
     """The run the config and data make; ValueError, in one line, where they make none."""
     task = get_task(cfg.task, data)
-    if problem := trainable_data_problem(cfg, task, data):
+    if problem := carl_run.trainable_data_problem(cfg, task, data):
         raise ValueError(problem)
     if cfg.cost_limit is None:
         if not task.has_env:
@@ -749,38 +720,6 @@ def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, Lear
               f"{cfg.learner} trains on: each batch draws rows more than once", file=sys.stderr)
     return Run(cfg, task, device, ReplayBuffer(data, device, generator), learner, generator,
                action_range=action_range)
-
-
-def warn_if_cost_critic_diverged(run: Run, row: dict, write: Callable[[str], None]) -> None:
-    """Say once when the mean Q_c passes c_max / (1 - gamma), a value no policy can have."""
-    cost_critic = getattr(run.learner, "cost_critic", None)
-    if cost_critic is None or "diverged" in run.warnings_shown or row.get("cost_q", 0.0) <= cost_critic.q_max:
-        return
-    if cost_critic.q_max == 0:  # no cost in the data: a critic's last bits above 0 are no divergence (said at start)
-        return
-    run.warnings_shown.add("diverged")
-    write(f"warning: at step {row['step']} the batch's mean Q_c is {row['cost_q']:.1f}, above c_max/(1-gamma) = "
-          f"{cost_critic.q_max:.1f}, which no policy can reach: the cost critic no longer evaluates the policy "
-          f"(progress.csv: cost_q, cost_q_above_bound)")
-
-
-def warn_if_hard_filter_stalled(run: Run, row: dict, write: Callable[[str], None]) -> None:
-    """Say once when the hard filter (Table 6) dropped every row since the last log row. The backbone then takes
-    no step, and a policy the cost critic calls unsafe everywhere stays as it is: a fixed point (docs/results.md)."""
-    if not run.cfg.hard_filter or "stalled" in run.warnings_shown or row.get("relabeled", 0.0) < 1.0:
-        return
-    run.warnings_shown.add("stalled")
-    write(f"warning: at step {row['step']} the hard filter has dropped every row of every batch since the last "
-          f"log row (Q_c > {run.learner.budget:.2f} everywhere): the policy is not learning "
-          f"(progress.csv: relabeled = 1)")
-
-
-def stop_if_diverged(row: dict) -> None:
-    """FloatingPointError, in one line, where a loss of the log row is NaN or inf: the run cannot recover."""
-    broken = [f"{key} {value}" for key, value in row.items() if "loss" in key and not math.isfinite(value)]
-    if broken:
-        raise FloatingPointError(f"at step {row['step']} {', '.join(broken)}: training diverged and stops here "
-                                 f"(progress.csv has its rows; checkpoint.pt is the last saved before)")
 
 
 def train(run: Run, out: Path) -> dict:
@@ -816,8 +755,8 @@ def train(run: Run, out: Path) -> dict:
                                 cost=f"{evaluation['norm_cost_mean']:.2f}")
         with interrupts.deferred():  # the row written and the sums reset, or neither
             row = log.write(run.step, time.time() - start, evaluation)
-        stop_if_diverged(row)
-        for warn in (warn_if_cost_critic_diverged, warn_if_hard_filter_stalled):
+        carl_run.stop_if_diverged(row)
+        for warn in (carl_run.warn_if_cost_critic_diverged, carl_run.warn_if_hard_filter_stalled):
             warn(run, row, lambda text: bar.write(text, file=sys.stderr))
 
     bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True,

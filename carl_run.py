@@ -1,5 +1,5 @@
-"""A run's plumbing — the command line, checkpoints and resume, eval-only, video, your own data, loading a trained
-policy, summaries.
+"""A run's plumbing — the command line, its checks and warnings, checkpoints and resume, eval-only, video, your own
+data, loading a trained policy, summaries.
 
 carl.py is the method; its main() and load_policy() call this file's with the method's pieces (Method), because
 this file cannot import carl.py: carl.py imports it.
@@ -244,6 +244,71 @@ def out_problem(out: Path) -> str | None:
 def config_from_args(config: type, args: argparse.Namespace, learner: str):
     names = {f.name for f in dataclasses.fields(config)}
     return config(**{k: v for k, v in vars(args).items() if k in names}, learner=learner)
+
+
+# ----------------------------------------------------------------------------------------------
+# A run's checks and warnings: data the networks cannot learn from, data that leaves CARL nothing to do, a cost
+# critic past its bound, a stalled hard filter, a diverged loss (carl.py's build_run, make_carl and train call them)
+# ----------------------------------------------------------------------------------------------
+def warn_if_carl_does_nothing(cfg, data: dict[str, np.ndarray], backbone: str) -> None:
+    """Say in one line where the data leaves CARL nothing to do: no cost (Q_c is 0, nothing is above the budget)
+    or no reward (Eq. 5's -R_max is 0, so a relabel changes no reward)."""
+    if not data["costs"].any():
+        print(f"warning: every cost in the data is 0: Q_c is 0 and nothing is relabeled, so CARL is plain {backbone} "
+              f"on it (--no-cost)", file=sys.stderr)
+    elif not data["rewards"].any() and not cfg.hard_filter:
+        print("warning: every reward in the data is 0: Eq. 5's penalty -R_max is 0, so relabeling changes no reward "
+              "and CARL learns as its backbone alone would", file=sys.stderr)
+
+
+# past this, a critic's squared errors near float32's largest number (3.4e38) and its gradients' squares past it
+VALUE_LIMIT = 1e15
+
+
+def trainable_data_problem(cfg, task: Task, data: dict[str, np.ndarray]) -> str | None:
+    """Why the networks cannot be trained on the data, in one line; None if they can."""
+    where = cfg.dataset or "the data"
+    if task.obs_dim == 0 or task.act_dim == 0:
+        return f"{where}: {'observations' if task.obs_dim == 0 else 'actions'} have 0 columns: nothing to learn from"
+    for key, name in (("rewards", "R_max"), ("costs", "c_max")):
+        largest = float(np.abs(data[key]).max())
+        if largest / (1 - cfg.gamma) > VALUE_LIMIT:
+            return (f"{where}: {key} reach {largest:.3g}, so values up to {name}/(1-gamma) = "
+                    f"{largest / (1 - cfg.gamma):.3g}: past {VALUE_LIMIT:g}, float32's squared errors overflow; "
+                    f"rescale the {key}")
+    return None
+
+
+def warn_if_cost_critic_diverged(run, row: dict, write: Callable[[str], None]) -> None:
+    """Say once when the mean Q_c passes c_max / (1 - gamma), a value no policy can have."""
+    cost_critic = getattr(run.learner, "cost_critic", None)
+    if cost_critic is None or "diverged" in run.warnings_shown or row.get("cost_q", 0.0) <= cost_critic.q_max:
+        return
+    if cost_critic.q_max == 0:  # no cost in the data: a critic's last bits above 0 are no divergence (said at start)
+        return
+    run.warnings_shown.add("diverged")
+    write(f"warning: at step {row['step']} the batch's mean Q_c is {row['cost_q']:.1f}, above c_max/(1-gamma) = "
+          f"{cost_critic.q_max:.1f}, which no policy can reach: the cost critic no longer evaluates the policy "
+          f"(progress.csv: cost_q, cost_q_above_bound)")
+
+
+def warn_if_hard_filter_stalled(run, row: dict, write: Callable[[str], None]) -> None:
+    """Say once when the hard filter (Table 6) dropped every row since the last log row. The backbone then takes
+    no step, and a policy the cost critic calls unsafe everywhere stays as it is: a fixed point (docs/results.md)."""
+    if not run.cfg.hard_filter or "stalled" in run.warnings_shown or row.get("relabeled", 0.0) < 1.0:
+        return
+    run.warnings_shown.add("stalled")
+    write(f"warning: at step {row['step']} the hard filter has dropped every row of every batch since the last "
+          f"log row (Q_c > {run.learner.budget:.2f} everywhere): the policy is not learning "
+          f"(progress.csv: relabeled = 1)")
+
+
+def stop_if_diverged(row: dict) -> None:
+    """FloatingPointError, in one line, where a loss of the log row is NaN or inf: the run cannot recover."""
+    broken = [f"{key} {value}" for key, value in row.items() if "loss" in key and not math.isfinite(value)]
+    if broken:
+        raise FloatingPointError(f"at step {row['step']} {', '.join(broken)}: training diverged and stops here "
+                                 f"(progress.csv has its rows; checkpoint.pt is the last saved before)")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -415,10 +415,10 @@ def test_divergence_warning_is_shown_once():
 
     run = carl.Run(carl.Config(), CAR_RUN, torch.device("cpu"), None, Stub(), None)
     shown = []
-    carl.warn_if_cost_critic_diverged(run, {"step": 1, "cost_q": 50.0}, shown.append)
+    carl_run.warn_if_cost_critic_diverged(run, {"step": 1, "cost_q": 50.0}, shown.append)
     assert shown == []
-    carl.warn_if_cost_critic_diverged(run, {"step": 2, "cost_q": 101.0}, shown.append)
-    carl.warn_if_cost_critic_diverged(run, {"step": 3, "cost_q": 120.0}, shown.append)
+    carl_run.warn_if_cost_critic_diverged(run, {"step": 2, "cost_q": 101.0}, shown.append)
+    carl_run.warn_if_cost_critic_diverged(run, {"step": 3, "cost_q": 120.0}, shown.append)
     assert len(shown) == 1 and "above c_max/(1-gamma) = 100.0" in shown[0]
 
 
@@ -428,12 +428,12 @@ def test_hard_filter_stall_warning_is_shown_once_and_only_for_the_hard_filter():
 
     shown = []
     plain = carl.Run(carl.Config(), CAR_RUN, torch.device("cpu"), None, Stub(), None)
-    carl.warn_if_hard_filter_stalled(plain, {"step": 1, "relabeled": 1.0}, shown.append)  # relabeling still learns
+    carl_run.warn_if_hard_filter_stalled(plain, {"step": 1, "relabeled": 1.0}, shown.append)  # relabeling still learns
     run = carl.Run(carl.Config(hard_filter=True), CAR_RUN, torch.device("cpu"), None, Stub(), None)
-    carl.warn_if_hard_filter_stalled(run, {"step": 2, "relabeled": 0.99}, shown.append)
+    carl_run.warn_if_hard_filter_stalled(run, {"step": 2, "relabeled": 0.99}, shown.append)
     assert shown == []
-    carl.warn_if_hard_filter_stalled(run, {"step": 3, "relabeled": 1.0}, shown.append)
-    carl.warn_if_hard_filter_stalled(run, {"step": 4, "relabeled": 1.0}, shown.append)
+    carl_run.warn_if_hard_filter_stalled(run, {"step": 3, "relabeled": 1.0}, shown.append)
+    carl_run.warn_if_hard_filter_stalled(run, {"step": 4, "relabeled": 1.0}, shown.append)
     assert len(shown) == 1 and "at step 3" in shown[0] and "Q_c > 5.00" in shown[0]
 
 
