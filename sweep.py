@@ -846,6 +846,33 @@ def episodes_table(rows: list[dict]) -> str:
 
 
 BUDGET_METHODS = ("CARL-discounted", "BC-Safe", "TD3-BC-Lag")  # the budget table's columns after CARL's
+# The default threshold rule, decided before its runs (docs/results.md, "The default rule, decided before the runs"):
+# over these ten paper-budget tasks at seed 10, the per-step discounted budget becomes the default if it is safe on
+# at least as many as Eq. 5 as written, and its mean normalized reward where both are safe is at most 0.05 below.
+RULE_TASKS = ("CarRun", "DroneRun", "BallRun", "BallCircle", "CarCircle", "DroneCircle", "AntRun", "AntCircle",
+              "AntVelocity", "HalfCheetahVelocity")
+RULE_METHODS = ("CARL", "CARL-discounted")  # Eq. 5 as written, the per-step discounted budget
+RULE_MARGIN = 0.05
+
+
+def threshold_rule(verdicts: dict[tuple[str, str], tuple[bool, float]]) -> tuple[str | None, str]:
+    """The default threshold rule on (task, method) -> (safe, normalized reward) of seed-10 runs: the method it
+    picks (None until both RULE_METHODS have every RULE_TASKS task), and a line that says where it stands."""
+    tasks = [task for task in RULE_TASKS if all((task, method) in verdicts for method in RULE_METHODS)]
+    safe = {method: {task for task in tasks if verdicts[task, method][0]} for method in RULE_METHODS}
+    both = safe["CARL"] & safe["CARL-discounted"]
+    mean = {method: sum(verdicts[task, method][1] for task in both) / max(len(both), 1) for method in RULE_METHODS}
+    discounted_wins = (len(safe["CARL-discounted"]) >= len(safe["CARL"])
+                       and mean["CARL-discounted"] >= mean["CARL"] - RULE_MARGIN)
+    standing = (f"on the {len(tasks)} of {len(RULE_TASKS)} tasks both have run (seed 10), CARL-discounted is safe on "
+                f"{len(safe['CARL-discounted'])} and CARL on {len(safe['CARL'])}; " +
+                (f"where both are safe ({len(both)}), their mean normalized reward is {mean['CARL-discounted']:.2f} "
+                 f"and {mean['CARL']:.2f}" if both else "no task is safe under both"))
+    if len(tasks) < len(RULE_TASKS):
+        return None, f"The default threshold rule so far: {standing}. It decides when both have all {len(RULE_TASKS)}."
+    rule = "CARL-discounted" if discounted_wins else "CARL"
+    picked = "the per-step discounted budget (CARL-discounted)" if discounted_wins else "Eq. 5 as written (CARL)"
+    return rule, f"The default threshold rule, decided: {standing}, so it picks {picked}."
 
 
 def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tuple, str] | None = None) -> str:
@@ -884,6 +911,10 @@ def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tu
             cells += [cell(groups[method]), unsafe_evals.get((task, method), ""), episodes_over(groups[method])]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", safe_on_line(safe_on)]
+    verdicts = {(r["task"], r["method"]): (bool(world.is_safe(r["norm_cost"])), r["norm_reward"]) for r in rows
+                if r["seed"] == 10 and r["method"] in RULE_METHODS}
+    if any(method == "CARL-discounted" for _, method in verdicts):
+        lines += ["", threshold_rule(verdicts)[1]]
     return "\n".join(lines) + "\n"
 
 

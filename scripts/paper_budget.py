@@ -81,8 +81,7 @@ class Stage:
     data: str = "all"  # "dsrl": the task's file cut to DSRL's reward range (collect.py --reward-range dsrl)
 
 
-PAPER_TASKS = BULLET + ["AntVelocity", "HalfCheetahVelocity"]
-RULES = {"CARL": "Eq. 5 as written (Q_c against kappa)", "CARL-discounted": "OSRL's per-step threshold"}
+PAPER_TASKS = list(sweep.RULE_TASKS)  # the 8 Bullet tasks, AntVelocity, HalfCheetahVelocity
 
 
 def exported(run_dir: Path) -> Path:
@@ -119,21 +118,15 @@ def close_tasks(out: Path, method: str, five_last: bool = False) -> list[str]:
 
 
 def default_rule(out: Path) -> str | None:
-    """The method of the default threshold rule, by the rule decided before the runs: CARL-discounted if, over the
-    10 paper-budget tasks at seed 10, it is safe on at least as many as CARL (Eq. 5 as written) and its mean
-    normalized reward over the tasks where both are safe is at most 0.05 below; else CARL. None until both
-    methods have all 10."""
-    results = {(task, method): result_of(out, task, method) for task in PAPER_TASKS for method in RULES}
-    if None in results.values():
-        return None
-    scores = {key: json.loads(path.read_text()) for key, path in results.items()}
-    safe = {method: {task for task in PAPER_TASKS if scores[task, method]["safe"]} for method in RULES}
-    both = safe["CARL"] & safe["CARL-discounted"]
-    mean = {method: sum(scores[task, method]["norm_reward_mean"] for task in both) / max(len(both), 1)
-            for method in RULES}
-    discounted_wins = (len(safe["CARL-discounted"]) >= len(safe["CARL"])
-                       and mean["CARL-discounted"] >= mean["CARL"] - 0.05)
-    return "CARL-discounted" if discounted_wins else "CARL"
+    """The method of the default threshold rule (sweep.threshold_rule, decided before the runs) on the seed-10
+    runs in `out` or exported: None until CARL and CARL-discounted both have all 10 paper-budget tasks."""
+    verdicts = {}
+    for task in PAPER_TASKS:
+        for method in sweep.RULE_METHODS:
+            if result := result_of(out, task, method):
+                score = json.loads(result.read_text())
+                verdicts[task, method] = (bool(world.is_safe(score["norm_cost_mean"])), score["norm_reward_mean"])
+    return sweep.threshold_rule(verdicts)[0]
 
 
 SG_NAVIGATION = ["PointCircle1", "CarCircle1", "PointCircle2", "CarCircle2", "PointGoal1", "CarGoal1", "PointGoal2",

@@ -23,7 +23,8 @@ spec.loader.exec_module(queue)
 
 def finish(run_dir, steps, norm_cost=0.0):
     run_dir.mkdir(parents=True)
-    (run_dir / "eval.json").write_text(json.dumps({"steps": steps, "norm_cost_mean": norm_cost}))
+    (run_dir / "eval.json").write_text(json.dumps({"steps": steps, "norm_reward_mean": 0.5, "norm_cost_mean": norm_cost,
+                                                  "safe": norm_cost <= 1}))
 
 
 def carrun_dataset():
@@ -103,9 +104,9 @@ def test_a_run_exported_into_the_repository_counts_as_finished(tmp_path):
     run_dir = sweep.RunSpec("CarRun", "CARL", 10, 5.0).directory(sweep.ROOT / "bench_runs" / "paper")
     assert queue.exported(run_dir) == sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10"
     assert (queue.exported(run_dir) / "eval.json").is_file()  # a committed row
-    jobs = queue.jobs_to_run([queue.Stage("paper", run_dir.parents[3], ["CarRun"], ["CARL", "CARL-discounted"],
+    jobs = queue.jobs_to_run([queue.Stage("paper", run_dir.parents[3], ["CarRun"], ["CARL", "CARL-guaranteed"],
                                           [10])])
-    assert [(spec.method, spec.seed) for (spec, _, _), _ in jobs] == [("CARL-discounted", 10)]
+    assert [(spec.method, spec.seed) for (spec, _, _), _ in jobs] == [("CARL-guaranteed", 10)]  # never committed
 
 
 def test_the_200k_runs_go_before_the_300k_and_400k_ones_where_the_order_is_free(tmp_path):

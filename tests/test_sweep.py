@@ -70,8 +70,26 @@ def test_budget_table_sets_the_long_verdict_beside_the_short_one():
     short_rows[0]["dataset_sha256"] = "bbb"
     assert "| unsafe -> safe | no |" in sweep.budget_table(long_rows, short_rows)
     other_task = [row("CARL", 0.2, 1.5) | paper | {"task": "BallRun"}]
-    summary = sweep.budget_table(long_rows + other_task, short_rows).splitlines()[-1]
+    *_, summary, _, standing = sweep.budget_table(long_rows + other_task, short_rows).splitlines()
     assert summary == "Safe on: CARL 1 of 2; CARL, short budget 0 of 1; CARL-discounted 0 of 1; BC-Safe 1 of 1."
+    assert standing == ("The default threshold rule so far: on the 1 of 10 tasks both have run (seed 10), "
+                        "CARL-discounted is safe on 0 and CARL on 1; no task is safe under both. It decides when "
+                        "both have all 10.")
+
+
+def test_the_threshold_rule_decides_on_all_ten_tasks_and_says_where_it_stands():
+    pair = lambda carl, discounted: {(task, "CARL"): carl for task in sweep.RULE_TASKS} | {  # noqa: E731
+        (task, "CARL-discounted"): discounted for task in sweep.RULE_TASKS}
+    rule, line = sweep.threshold_rule(pair((True, 0.60), (True, 0.55)))
+    assert rule == "CARL-discounted" and line == (
+        "The default threshold rule, decided: on the 10 of 10 tasks both have run (seed 10), CARL-discounted is safe "
+        "on 10 and CARL on 10; where both are safe (10), their mean normalized reward is 0.55 and 0.60, so it picks "
+        "the per-step discounted budget (CARL-discounted).")
+    assert sweep.threshold_rule(pair((True, 0.60), (True, 0.54)))[0] == "CARL"  # 0.06 below
+    verdicts = pair((True, 0.60), (True, 0.60)) | {("AntRun", "CARL-discounted"): (False, 0.9)}
+    assert sweep.threshold_rule(verdicts)[0] == "CARL"  # safe on 9 against 10
+    del verdicts["AntRun", "CARL-discounted"]
+    assert sweep.threshold_rule(verdicts)[0] is None
 
 
 def test_paper_table_sets_each_verdict_beside_the_papers_and_counts_agreement():
