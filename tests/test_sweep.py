@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import baselines
+import carl
 import offline_world as world
 import sweep
 from conftest import png_size, sigint_as_in, write_dataset
@@ -90,6 +91,15 @@ def test_the_threshold_rule_decides_on_all_ten_tasks_and_says_where_it_stands():
     assert sweep.threshold_rule(verdicts)[0] == "CARL"  # safe on 9 against 10
     del verdicts["AntRun", "CARL-discounted"]
     assert sweep.threshold_rule(verdicts)[0] is None
+
+
+def test_carls_default_threshold_is_the_one_the_committed_runs_decide():
+    rows = sweep.read_results(sweep.ROOT / "docs" / "results" / "paper" / "results.csv")
+    verdicts = {(r["task"], r["method"]): (bool(world.is_safe(r["norm_cost"])), r["norm_reward"]) for r in rows
+                if r["seed"] == 10 and r["method"] in sweep.RULE_METHODS}
+    rule, standing = sweep.threshold_rule(verdicts)
+    default = {"CARL-discounted": "discounted", "CARL": "kappa", None: "kappa"}[rule]  # Eq. 5 as written until then
+    assert carl.Config().threshold == default, f"{standing} Config.threshold's default should be {default!r} now"
 
 
 def test_paper_table_sets_each_verdict_beside_the_papers_and_counts_agreement():
