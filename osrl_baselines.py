@@ -499,20 +499,23 @@ OSRL_LEARNERS = {method: make_transition_learner(method) for method in ("cpq", "
 OSRL_LEARNERS["cdt"] = make_cdt
 
 
+def values_of(argv: list[str], option: str) -> list[str]:
+    """The values the command line gives `option` (as `--option VALUE` or `--option=VALUE`), in their order."""
+    return [argv[i + 1] if arg == option else arg.split("=", 1)[1] for i, arg in enumerate(argv)
+            if (arg == option and i + 1 < len(argv)) or arg.startswith(option + "=")]
+
+
 def chosen_method(argv: list[str]) -> str:
     """The --method of the command line, for the message when OSRL is missing (a --resume names none)."""
-    for i, arg in enumerate(argv):
-        if arg == "--method" and i + 1 < len(argv):
-            return argv[i + 1]
-        if arg.startswith("--method="):
-            return arg.split("=", 1)[1]
+    methods = values_of(argv, "--method")
+    if methods:
+        return methods[0]
     return "osrl_baselines.py" if "--resume" in argv else next(iter(OSRL_LEARNERS))
 
 
 def resumed_learner(argv: list[str]) -> str | None:
     """The learner the run folder of a --resume DIR names in its config.json; None where that cannot be read."""
-    folders = [argv[i + 1] for i, arg in enumerate(argv[:-1]) if arg == "--resume"]
-    folders += [arg.split("=", 1)[1] for arg in argv if arg.startswith("--resume=")]
+    folders = values_of(argv, "--resume")
     try:
         return carl_run.run_record(Path(folders[-1])).get("learner") if folders else None
     except (carl_run.CheckpointError, OSError):

@@ -855,6 +855,12 @@ RULE_METHODS = ("CARL", "CARL-discounted")  # Eq. 5 as written, the per-step dis
 RULE_MARGIN = 0.05
 
 
+def rule_verdicts(rows: list[dict]) -> dict[tuple[str, str], tuple[bool, float]]:
+    """(task, method) -> (safe, normalized reward) of the rows' seed-10 runs of RULE_METHODS: threshold_rule's input."""
+    return {(r["task"], r["method"]): (bool(world.is_safe(r["norm_cost"])), r["norm_reward"]) for r in rows
+            if r["seed"] == 10 and r["method"] in RULE_METHODS}
+
+
 def threshold_rule(verdicts: dict[tuple[str, str], tuple[bool, float]]) -> tuple[str | None, str]:
     """The default threshold rule on (task, method) -> (safe, normalized reward) of seed-10 runs: the method it
     picks (None until both RULE_METHODS have every RULE_TASKS task), and a line that says where it stands."""
@@ -911,8 +917,7 @@ def budget_table(rows: list[dict], short_rows: list[dict], unsafe_evals: dict[tu
             cells += [cell(groups[method]), unsafe_evals.get((task, method), ""), episodes_over(groups[method])]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", safe_on_line(safe_on)]
-    verdicts = {(r["task"], r["method"]): (bool(world.is_safe(r["norm_cost"])), r["norm_reward"]) for r in rows
-                if r["seed"] == 10 and r["method"] in RULE_METHODS}
+    verdicts = rule_verdicts(rows)
     if any(method == "CARL-discounted" for _, method in verdicts):
         lines += ["", threshold_rule(verdicts)[1]]
     return "\n".join(lines) + "\n"

@@ -95,9 +95,7 @@ def test_the_threshold_rule_decides_on_all_ten_tasks_and_says_where_it_stands():
 
 def test_carls_default_threshold_is_the_one_the_committed_runs_decide():
     rows = sweep.read_results(sweep.ROOT / "docs" / "results" / "paper" / "results.csv")
-    verdicts = {(r["task"], r["method"]): (bool(world.is_safe(r["norm_cost"])), r["norm_reward"]) for r in rows
-                if r["seed"] == 10 and r["method"] in sweep.RULE_METHODS}
-    rule, standing = sweep.threshold_rule(verdicts)
+    rule, standing = sweep.threshold_rule(sweep.rule_verdicts(rows))
     default = {"CARL-discounted": "discounted", "CARL": "kappa", None: "kappa"}[rule]  # Eq. 5 as written until then
     assert carl.Config().threshold == default, f"{standing} Config.threshold's default should be {default!r} now"
 
