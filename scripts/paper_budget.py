@@ -8,14 +8,14 @@
      HalfCheetahVelocity (400k updates);
   3. CDT on CarRun and DroneRun (cpu), CPQ, COptiDICE and CDT at seeds 20 and 30 where close;
   4. which budget Eq. 5 compares Q_c with: CARL-discounted (OSRL's per-step threshold) at seed 10 on the seven
-     other Bullet tasks, the quick builds and the 200k runs first; once both rules have all 10 paper-budget tasks,
-     the default rule (docs/results.md, "The default rule, decided before the runs") at seeds 20 and 30 where
-     its seed 10 is close (a normalized cost of 0.5-2, or any of its last five evaluations over 1); then the
-     default rule on the eight Safety-Gymnasium navigation tasks at the cpu preset (bench_runs/cpu_sg; seeds 20
-     and 30 where seed 10 took under 15 minutes) and at the paper's 400k on CarCircle1 and PointGoal1; last, the
-     default rule and BC-Safe
-     on CarRun, BallCircle and DroneCircle's files cut to DSRL's reward range (bench_runs/paper_dsrl_range;
-     `collect.py --reward-range dsrl --source`, written beside the task's file).
+     other Bullet tasks, the quick builds first, then the longest run left (DroneRun, 300k); BC-Safe on CarRun,
+     BallCircle and DroneCircle's files cut to DSRL's reward range (bench_runs/paper_dsrl_range; `collect.py
+     --reward-range dsrl --source`, written beside the task's file), which needs no rule; once both rules have all
+     10 paper-budget tasks, the default rule (docs/results.md, "The default rule, decided before the runs") at
+     seeds 20 and 30 where its seed 10 is close (a normalized cost of 0.5-2, or any of its last five evaluations
+     over 1); then the default rule on the eight Safety-Gymnasium navigation tasks at the cpu preset
+     (bench_runs/cpu_sg; seeds 20 and 30 where seed 10 took under 15 minutes) and at the paper's 400k on CarCircle1
+     and PointGoal1; last, the default rule on the three files cut to DSRL's reward range.
 
 A run counts as finished where its sweep folder or its exported copy (docs/results/<sweep>/, the committed rows)
 has an eval.json of its updates: a new machine does not run the committed runs again.
@@ -159,18 +159,22 @@ def plan(paper: Path, osrl: Path, sg: Path | None = None, dsrl_range: Path | Non
                Stage("cpu", osrl, ["CarRun", "DroneRun"], ["CDT"], [10])]
     stages += [Stage("cpu", osrl, close_tasks(osrl, method), [method], [20, 30])
                for method in ("CPQ", "COptiDICE", "CDT")]
-    # quick builds first (BallRun, BallCircle, DroneRun and CarRun take 2-4 min, the Circle ones 12-18), 200k first
-    quick_first = ["CarRun", "BallRun", "BallCircle", "DroneCircle", "CarCircle", "AntCircle", "DroneRun"]
+    # quick builds first (BallRun, BallCircle, DroneRun and CarRun take 2-4 min, the Circle ones 12-18), then the
+    # 300k DroneRun before the 200k AntCircle: with the checkpoints carried, the longest run left starts first
+    quick_first = ["CarRun", "BallRun", "BallCircle", "DroneCircle", "CarCircle", "DroneRun", "AntCircle"]
     stages.append(Stage("paper", paper, quick_first, ["CARL-discounted"], [10]))
+    dsrl_range = dsrl_range or paper.with_name("paper_dsrl_range")
+    cut_tasks = ["CarRun", "BallCircle", "DroneCircle"]
+    # BC-Safe needs no threshold rule: its runs keep a core busy while the rule's last run goes on
+    stages.append(Stage("paper", dsrl_range, cut_tasks, ["BC-Safe"], [10], data="dsrl"))
     rule = default_rule(paper)
     if rule:
-        sg, dsrl_range = sg or paper.with_name("cpu_sg"), dsrl_range or paper.with_name("paper_dsrl_range")
+        sg = sg or paper.with_name("cpu_sg")
         stages += [Stage("paper", paper, close_tasks(paper, rule, five_last=True), [rule], [20, 30]),
                    Stage("cpu", sg, SG_NAVIGATION, [rule], [10]),
                    Stage("cpu", sg, quick_tasks(sg, rule, SG_NAVIGATION), [rule], [20, 30]),
                    Stage("paper", paper, ["CarCircle1", "PointGoal1"], [rule], [10]),
-                   Stage("paper", dsrl_range, ["CarRun", "BallCircle", "DroneCircle"], [rule, "BC-Safe"], [10],
-                         data="dsrl")]
+                   Stage("paper", dsrl_range, cut_tasks, [rule], [10], data="dsrl")]
     return stages
 
 

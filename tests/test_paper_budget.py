@@ -75,8 +75,9 @@ def test_the_default_rule_is_decided_once_both_rules_have_all_ten_tasks(tmp_path
         finish_pair(tmp_path, task, (0.60, 0.2), (0.56, 0.1))  # both safe; discounted 0.04 below
     assert queue.default_rule(tmp_path) is None
     stages = queue.plan(tmp_path, tmp_path / "osrl")
-    assert (stages[-1].methods, stages[-1].seeds) == (["CARL-discounted"], [10])  # no decision yet
-    assert sorted(stages[-1].tasks) == sorted(set(queue.BULLET) - {"AntRun"})
+    assert [stage.methods for stage in stages[-2:]] == [["CARL-discounted"], ["BC-Safe"]]  # no decision yet
+    assert sorted(stages[-2].tasks) == sorted(set(queue.BULLET) - {"AntRun"}) and stages[-1].data == "dsrl"
+    assert stages[-2].tasks[-2:] == ["DroneRun", "AntCircle"]  # carried on: the longest run left starts first
     finish_pair(tmp_path, "HalfCheetahVelocity", (0.96, 7.4), (0.94, 0.1))  # only discounted is safe
     assert queue.default_rule(tmp_path) == "CARL-discounted"
     (tmp_path / "BallRun" / "CARL-discounted" / "kappa5" / "seed10" / "eval.json").write_text(
@@ -261,8 +262,9 @@ def test_after_the_decision_come_safety_gymnasium_and_the_files_cut_to_dsrls_ran
         (run_dir / "progress.csv").write_text(f"step,time_s\n15000,{seconds}\n")
     stages = queue.plan(tmp_path, tmp_path / "osrl", sg, cut)
     assert queue.Stage("cpu", sg, ["PointCircle1"], ["CARL-discounted"], [20, 30]) in stages  # under 15 min
-    assert stages[-1] == queue.Stage("paper", cut, ["CarRun", "BallCircle", "DroneCircle"],
-                                     ["CARL-discounted", "BC-Safe"], [10], data="dsrl")
+    cut_tasks = ["CarRun", "BallCircle", "DroneCircle"]
+    assert stages[-1] == queue.Stage("paper", cut, cut_tasks, ["CARL-discounted"], [10], data="dsrl")
+    assert queue.Stage("paper", cut, cut_tasks, ["BC-Safe"], [10], data="dsrl") in stages  # before the decision too
     (spec, command, _), _ = queue.jobs_to_run([stages[-1]])[0]
     assert command[2:5] == ["--build-then-run", "CarRun:dsrl", "--"]
     data = command[command.index("--dataset") + 1]
