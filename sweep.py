@@ -59,28 +59,31 @@ PRESETS = {
                        "--log-every", "50", "--checkpoint-every", "100"], "steps": 200, "seeds": [10], "mk": 100},
 }
 
+# Eq. 5 as written. Each CARL label names its threshold rule, so that its runs keep the rule its committed rows ran
+# under whatever carl.py's default is.
+EQ5 = ["--threshold", "kappa"]
 # method name -> (script, extra options; "{mk}" is the preset's M = K, data variant)
 METHODS = {
-    "CARL": ("carl.py", [], "all"),
-    "CARL-Vmax": ("carl.py", ["--penalty", "vmax"], "all"),  # Table 3
-    "HardFilter": ("carl.py", ["--hard-filter"], "all"),  # Table 6
-    "CARL-MK": ("carl.py", ["--cost-updates", "{mk}", "--backbone-updates", "{mk}"], "all"),  # Fig. 1
+    "CARL": ("carl.py", EQ5, "all"),
+    "CARL-Vmax": ("carl.py", [*EQ5, "--penalty", "vmax"], "all"),  # Table 3
+    "HardFilter": ("carl.py", [*EQ5, "--hard-filter"], "all"),  # Table 6
+    "CARL-MK": ("carl.py", [*EQ5, "--cost-updates", "{mk}", "--backbone-updates", "{mk}"], "all"),  # Fig. 1
     "TD3-BC": ("carl.py", ["--no-cost"], "all"),
     "BC-Safe": ("baselines.py", ["--method", "bc-safe"], "all"),
     "TD3-BC-Lag": ("baselines.py", ["--method", "lagrangian"], "all"),
-    "CARL-unsafe-data": ("carl.py", [], "unsafe"),  # Table 5: trained on episodes with cost > kappa only
+    "CARL-unsafe-data": ("carl.py", EQ5, "unsafe"),  # Table 5: trained on episodes with cost > kappa only
 }
 DEFAULT_METHODS = list(METHODS)
 # the FQE variants the cost critic's fix was chosen from (docs/cost_critic.md)
 METHODS |= {
-    "CARL-plain-FQE": ("carl.py", ["--no-fqe-bound", "--no-cost-layer-norm"], "all"),  # FQE as first written
-    "CARL-bound-only": ("carl.py", ["--no-cost-layer-norm"], "all"),
-    "CARL-LN-only": ("carl.py", ["--no-fqe-bound"], "all"),
+    "CARL-plain-FQE": ("carl.py", [*EQ5, "--no-fqe-bound", "--no-cost-layer-norm"], "all"),  # FQE as first written
+    "CARL-bound-only": ("carl.py", [*EQ5, "--no-cost-layer-norm"], "all"),
+    "CARL-LN-only": ("carl.py", [*EQ5, "--no-fqe-bound"], "all"),
 }
 # Table 2: CARL wrapped around IQL, beside the backbone alone
 METHODS |= {
     "IQL": ("carl.py", ["--no-cost", "--backbone", "iql"], "all"),
-    "CARL-IQL": ("carl.py", ["--backbone", "iql"], "all"),
+    "CARL-IQL": ("carl.py", [*EQ5, "--backbone", "iql"], "all"),
 }
 # Eq. 5 with the per-step discounted budget kappa (1 - gamma^T) / ((1 - gamma) T) in place of kappa (docs/running.md)
 METHODS |= {"CARL-discounted": ("carl.py", ["--threshold", "discounted"], "all")}

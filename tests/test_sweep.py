@@ -100,6 +100,18 @@ def test_carls_default_threshold_is_the_one_the_committed_runs_decide():
     assert carl.Config().threshold == default, f"{standing} Config.threshold's default should be {default!r} now"
 
 
+def test_every_carl_label_names_its_threshold_rule_so_a_new_default_leaves_its_runs_alone():
+    relabelling = {name: args for name, (script, args, _) in sweep.METHODS.items()
+                   if script == "carl.py" and "--no-cost" not in args}
+    assert {"CARL", "CARL-IQL", "HardFilter", "CARL-discounted"} <= set(relabelling)
+    rules = {name: args[args.index("--threshold") + 1] for name, args in relabelling.items() if "--threshold" in args}
+    assert set(rules) == set(relabelling)
+    assert {name for name, rule in rules.items() if rule != "kappa"} == {"CARL-discounted", "CARL-guaranteed"}
+    spec = sweep.RunSpec("CarRun", "CARL-IQL", 10, 5.0)
+    command = sweep.command_for(spec, sweep.PRESETS["smoke"], Path("d.hdf5"), Path("out"), None)
+    assert command[command.index("--threshold") + 1] == "kappa" and "iql" in command
+
+
 def test_paper_table_sets_each_verdict_beside_the_papers_and_counts_agreement():
     budget = {"steps": 200_000, "batch_size": 512}
     rows = [row("CARL", 0.6, 0.5) | budget, row("CARL", 0.8, 0.9, seed=20) | budget, row("CPQ", 0.1, 3.0) | budget,
