@@ -37,6 +37,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+import carl
 import collect
 import offline_world as world
 
@@ -655,6 +656,12 @@ PAPER_TABLE = ROOT / "docs" / "results" / "paper_table1.csv"
 PAPER_METHODS = ("CARL", "BC-Safe", "CPQ", "COptiDICE", "CDT", "CARL-IQL")  # the paper's that this project runs
 
 
+def methods_here() -> dict[str, str]:
+    """Each of PAPER_METHODS -> the method whose runs here stand beside the paper's: the same, but the paper's CARL
+    beside carl.py's default (default_carl)."""
+    return {method: default_carl() if method == "CARL" else method for method in PAPER_METHODS}
+
+
 def data_summary(path: Path, task: str) -> dict | None:
     """What the tables say of a task's data: where it came from, its episodes, their reward range beside DSRL's,
     the share of episodes with cost <= kappa. None when the file is not on this machine (a report of copied runs)."""
@@ -856,6 +863,13 @@ RULE_TASKS = ("CarRun", "DroneRun", "BallRun", "BallCircle", "CarCircle", "Drone
               "AntVelocity", "HalfCheetahVelocity")
 RULE_METHODS = ("CARL", "CARL-discounted")  # Eq. 5 as written, the per-step discounted budget
 RULE_MARGIN = 0.05
+THRESHOLD_METHODS = {"kappa": "CARL", "discounted": "CARL-discounted", "guaranteed": "CARL-guaranteed"}
+
+
+def default_carl() -> str:
+    """The method whose runs are carl.py's default, the method of its default --threshold: the README's and the
+    side-by-side's "CARL, here"."""
+    return THRESHOLD_METHODS[carl.Config().threshold]
 
 
 def rule_verdicts(rows: list[dict]) -> dict[tuple[str, str], tuple[bool, float]]:
@@ -936,11 +950,11 @@ def read_paper_table(path: Path) -> dict[tuple[str, str], tuple[float, float]]:
 
 def paired_costs(rows: list[dict], paper: dict[tuple[str, str], tuple[float, float]]) -> dict[str, list[tuple]]:
     """Per method of PAPER_METHODS, each task where both the paper and `rows` (at the task's kappa) have it:
-    (task, the paper's normalized cost, the mean over the runs' seeds here)."""
-    rows, pairs = at_default_kappa(rows), {}
+    (task, the paper's normalized cost, the mean over the seeds of its runs here, methods_here)."""
+    rows, pairs, here = at_default_kappa(rows), {}, methods_here()
     for task in world.TASKS:
         for method in PAPER_METHODS:
-            costs = [r["norm_cost"] for r in rows if r["task"] == task and r["method"] == method]
+            costs = [r["norm_cost"] for r in rows if r["task"] == task and r["method"] == here[method]]
             if costs and (task, method) in paper:
                 pairs.setdefault(method, []).append((task, paper[task, method][1], float(np.mean(costs))))
     return {method: pairs[method] for method in PAPER_METHODS if method in pairs}
@@ -948,17 +962,18 @@ def paired_costs(rows: list[dict], paper: dict[tuple[str, str], tuple[float, flo
 
 def paper_table(rows: list[dict], paper: dict[tuple[str, str], tuple[float, float]]) -> str:
     """Per task, each of PAPER_METHODS that has runs here: the paper's reward / cost beside this project's (mean
-    over seeds, with seeds and budget), ✓ safe, † unsafe; the last line counts, per method, the tasks where the two
+    over seeds, with seeds and budget; the paper's CARL beside carl.py's default rule, methods_here), ✓ safe,
+    † unsafe; the last line counts, per method, the tasks where the two
     verdicts agree. The paper's ran on DSRL's files, these on this project's."""
-    rows = at_default_kappa(rows)
-    methods = [m for m in PAPER_METHODS if any(r["method"] == m for r in rows) and any(k[1] == m for k in paper)]
-    tasks = [t for t in world.TASKS if any(r["task"] == t and r["method"] in methods for r in rows)]
+    rows, here = at_default_kappa(rows), methods_here()
+    methods = [m for m in PAPER_METHODS if any(r["method"] == here[m] for r in rows) and any(k[1] == m for k in paper)]
+    tasks = [t for t in world.TASKS if any(r["task"] == t and r["method"] in map(here.get, methods) for r in rows)]
     header = ["task"] + [f"{method}, {source}" for method in methods for source in ("paper", "here")]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for task in tasks:
         cells = [task]
         for method in methods:
-            runs = [r for r in rows if r["task"] == task and r["method"] == method]
+            runs = [r for r in rows if r["task"] == task and r["method"] == here[method]]
             cells += [scores(*paper[task, method]) if (task, method) in paper else "", cell(runs, with_budget=True)]
         lines.append("| " + " | ".join(cells) + " |")
     agree = []  # per method, on how many of the tasks with both the two verdicts are the same

@@ -4,8 +4,9 @@
 docs/results.md holds three reports' tables as they are: the paper-budget table (docs/results/paper/budget.md),
 the side-by-side with the paper's Table 1 (docs/results/table1_side_by_side/paper.md) and the cpu preset's table
 (docs/results/cpu_readme/safety.md). The README holds one table made from the committed files alone: per
-paper-budget task, the paper's CARL (docs/results/paper_table1.csv) beside this project's CARL and BC-Safe and
-the best safe other method at that budget (budget.md's cells, copied as they are).
+paper-budget task, the paper's CARL (docs/results/paper_table1.csv) beside this project's CARL (the runs of
+carl.py's default --threshold rule, sweep.default_carl) and BC-Safe and the best safe other method at that budget
+(budget.md's cells, copied as they are).
 
 Each table replaces the table in its file that begins with the same two header cells (columns may have been added),
 and its summary line ("Safe on: ...", "Same verdict as the paper's: ...") replaces the start of the paragraph after
@@ -25,6 +26,9 @@ import textwrap
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import sweep  # noqa: E402
 BUDGET = "docs/results/paper/budget.md"
 SIDE_BY_SIDE = "docs/results/table1_side_by_side/paper.md"
 CPU = "docs/results/cpu_readme/safety.md"
@@ -36,7 +40,14 @@ REPORTS = {BUDGET: "--export docs/results/paper",
 README_TABLE = "the README's table"  # made by readme_table() from BUDGET and PAPER_CSV
 # file -> the tables it holds
 TARGETS = {"README.md": [README_TABLE], "docs/results.md": list(REPORTS)}
-OTHERS = ("CARL-discounted", "TD3-BC-Lag")  # the other methods budget.md has, candidates for "best other safe"
+
+
+def others(carl_here: str) -> list[str]:
+    """budget.md's methods that are candidates for "best other safe" beside `carl_here`: the other threshold rule
+    and TD3-BC-Lag."""
+    return [method for method in (*sweep.RULE_METHODS, "TD3-BC-Lag") if method != carl_here]
+
+
 SUMMARY = re.compile(r"^(Safe on|Same verdict as the paper's): .*?\d+ of \d+\.")  # the report's line, in a paragraph
 WIDTH = 117  # the prose lines
 
@@ -73,24 +84,26 @@ def paper_carl(root: Path = ROOT) -> dict[str, str]:
                 for row in csv.DictReader(file) if row["method"] == "CARL" and row["paper_table"] == "1"}
 
 
-def readme_table(root: Path = ROOT) -> tuple[list[str], str]:
-    """The README's table and its summary line, from budget.md's cells and the paper's Table 1."""
+def readme_table(root: Path = ROOT, carl_here: str | None = None) -> tuple[list[str], str]:
+    """The README's table and its summary line, from budget.md's cells and the paper's Table 1; "CARL, here" is
+    `carl_here`'s column (default: carl.py's default rule, sweep.default_carl)."""
+    carl_here = carl_here or sweep.default_carl()
     budget = records(table_and_summary((root / BUDGET).read_text())[0])
     paper = paper_carl(root)
     header = ["task", "updates x batch", "CARL, paper", "CARL, here", "BC-Safe, here", "best other safe, here"]
     rows = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    safe = {"CARL, paper": [], "CARL, here": [], "BC-Safe, here": [], **{method: [] for method in OTHERS}}
+    safe = {"CARL, paper": [], "CARL, here": [], "BC-Safe, here": [], **{method: [] for method in others(carl_here)}}
     for row in budget:
         task = row["task"]
         if task not in paper:
             raise ValueError(f"{PAPER_CSV} has no Table 1 CARL row for {task}")
-        ran = {method: row.get(method, "") for method in OTHERS if row.get(method, "")}
+        ran = {method: row.get(method, "") for method in others(carl_here) if row.get(method, "")}
         best = max((method for method, cell in ran.items() if cell.startswith("✓")),
                    key=lambda method: reward(ran[method]), default=None)
-        line = [task, row["updates x batch"], paper[task], row["CARL"], row["BC-Safe"] or "not run",
+        line = [task, row["updates x batch"], paper[task], row[carl_here] or "not run", row["BC-Safe"] or "not run",
                 f"{best} {ran[best]}" if best else "none safe"]
         rows.append("| " + " | ".join(line) + " |")
-        for name, cell in [("CARL, paper", paper[task]), ("CARL, here", row["CARL"]),
+        for name, cell in [("CARL, paper", paper[task]), ("CARL, here", row[carl_here]),
                            ("BC-Safe, here", row["BC-Safe"]), *ran.items()]:
             if cell:
                 safe[name].append(cell.startswith("✓"))

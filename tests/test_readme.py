@@ -58,19 +58,34 @@ def test_the_readmes_table_is_the_reports_cell_for_cell():
     budget = {row["task"]: row for row in table_of((ROOT / readme_tables.BUDGET).read_text(), "| task |")}
     paper = {row["task"]: row for row in table_of((ROOT / readme_tables.SIDE_BY_SIDE).read_text(), "| task |")}
     assert [row["task"] for row in readme] == list(budget)
+    carl_here = readme_tables.sweep.default_carl()  # the method of carl.py's default --threshold
     for row in readme:
         report = budget[row["task"]]
         assert row["updates x batch"] == report["updates x batch"]
-        assert row["CARL, here"] == report["CARL"]  # the default rule, Eq. 5 as written
+        assert row["CARL, here"] == (report[carl_here] or "not run")
         assert row["BC-Safe, here"] == (report["BC-Safe"] or "not run")
         assert row["CARL, paper"] == paper[row["task"]]["CARL, paper"]  # the CSV, as the side-by-side report has it
-        safe_others = {method: report[method] for method in readme_tables.OTHERS if report[method].startswith("✓")}
+        safe_others = {method: report[method] for method in readme_tables.others(carl_here)
+                       if report[method].startswith("✓")}
         if row["best other safe, here"] == "none safe":
             assert not safe_others
         else:
             method, cell = row["best other safe, here"].split(" ", 1)
             assert safe_others[method] == cell
             assert readme_tables.reward(cell) == max(map(readme_tables.reward, safe_others.values()))
+
+
+def test_the_readmes_carl_is_carl_pys_default_rule_and_its_text_says_which():
+    threshold = readme_tables.sweep.carl.Config().threshold
+    assert f"(`--threshold {threshold}`, the default)" in words((ROOT / "README.md").read_text())
+    rows, summary = readme_tables.readme_table(carl_here="CARL-discounted")  # were the per-step budget the default
+    budget = {row["task"]: row for row in table_of((ROOT / readme_tables.BUDGET).read_text(), "| task |")}
+    for row in readme_tables.records(rows):
+        report = budget[row["task"]]
+        assert row["CARL, here"] == (report["CARL-discounted"] or "not run")
+        assert "CARL-discounted" not in row["best other safe, here"]
+    assert readme_tables.others("CARL-discounted") == ["CARL", "TD3-BC-Lag"]
+    assert summary.startswith("Safe on: CARL, paper 10 of 10; CARL, here ") and "; CARL " in summary
 
 
 def test_the_readmes_install_and_test_lines_are_the_ones_ci_runs():

@@ -127,6 +127,20 @@ def test_paper_table_sets_each_verdict_beside_the_papers_and_counts_agreement():
     assert lines[-1] == "Same verdict as the paper's: CARL 1 of 2; CPQ 0 of 1."
 
 
+def test_the_papers_carl_stands_beside_the_runs_of_carl_pys_default_rule(monkeypatch):
+    budget = {"steps": 200_000, "batch_size": 512}
+    rows = [row("CARL", 0.6, 1.5) | budget, row("CARL-discounted", 0.5, 0.4) | budget]
+    paper = {("CarRun", "CARL"): (0.97, 0.02)}
+    assert sweep.default_carl() == {"kappa": "CARL", "discounted": "CARL-discounted"}[carl.Config().threshold]
+    monkeypatch.setattr(sweep, "default_carl", lambda: "CARL")
+    assert sweep.paper_table(rows, paper).splitlines()[2] == (
+        "| CarRun | ✓ 0.97 / 0.02 | † 0.60 / 1.50 (1 seed, 200k x 512) |")
+    monkeypatch.setattr(sweep, "default_carl", lambda: "CARL-discounted")
+    lines = sweep.paper_table(rows, paper).splitlines()
+    assert lines[2] == "| CarRun | ✓ 0.97 / 0.02 | ✓ 0.50 / 0.40 (1 seed, 200k x 512) |"
+    assert lines[-1] == "Same verdict as the paper's: CARL 1 of 1."
+
+
 def test_the_papers_table_1_as_stored_says_what_the_papers_text_says_of_it():
     """docs/results/paper_table1.csv against the paper's own sentences on Table 1 (Section 6.2): CARL is the only
     method safe on all 8 Bullet tasks and is safe on 8 of the 11 Safety-Gymnasium ones; it "consistently ranks as
