@@ -247,17 +247,21 @@ def seconds_per_update(spec: sweep.RunSpec, run_dir: Path) -> float | None:
 
 
 def time_left(planned: list[tuple[tuple, int]], workers: int) -> str:
-    """About how long the planned runs' updates take at `workers` at a time, each at its seconds_per_update."""
-    seconds, unknown = 0.0, set()
+    """About how long the planned runs take at `workers` at a time, each at its seconds_per_update: their updates in
+    all, and when the last one ends where each run goes to the first worker free, in order, as the pool takes them
+    (a long run late in the order ends last, whatever the mean says)."""
+    worker_ends, unknown = [0.0] * workers, set()
     for (spec, _, run_dir), steps in planned:
         rate = seconds_per_update(spec, run_dir)
         if rate is None:
             unknown.add(spec.method)
-        else:
-            seconds += rate * max(steps - updates_done(run_dir), 0)
+            continue
+        first_free = worker_ends.index(min(worker_ends))
+        worker_ends[first_free] += rate * max(steps - updates_done(run_dir), 0)
     unrated = f"; no rate yet for {', '.join(sorted(unknown))}, not counted" if unknown else ""
-    return (f"about {seconds / 3600 / workers:.1f} h of updates at {workers} at a time (each run at its own or its "
-            f"method's seconds per update so far, from progress.csv; builds not counted{unrated})")
+    return (f"about {sum(worker_ends) / 3600:.1f} h of updates, the last run ending after about "
+            f"{max(worker_ends) / 3600:.1f} h at {workers} at a time (each run at its own or its method's seconds "
+            f"per update so far, from progress.csv; builds not counted{unrated})")
 
 
 def build_once(task: str, learners_at_a_time: int) -> None:

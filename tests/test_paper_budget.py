@@ -241,7 +241,21 @@ def test_the_dry_run_says_how_long_at_each_methods_own_rate(tmp_path, monkeypatc
     (started / "progress.csv").write_text("step,time_s\n50,1.0\n150,7200.0\n")
     queue.main(["--dry-run", "--workers", "1"])
     summary = capsys.readouterr().out.strip().splitlines()[-1]
-    assert "about 3.3 h of updates at 1 at a time" in summary and "no rate yet for BC-Safe, not counted" in summary
+    assert "about 3.3 h of updates, the last run ending after about 3.3 h at 1 at a time" in summary
+    assert "no rate yet for BC-Safe, not counted" in summary
+
+
+def test_the_time_left_is_that_of_the_pool_taking_the_runs_in_order(tmp_path):
+    """Three runs of 1 h, 3 h and 1 h at 2 at a time: the third goes to the worker that ends the first, so the last
+    run ends after 3 h, not after the 2.5 h of the updates' mean."""
+    planned = []
+    for seed, hours in [(10, 1), (20, 3), (30, 1)]:
+        run_dir = sweep.RunSpec("CarRun", "CARL", seed, 5.0).directory(tmp_path)
+        run_dir.mkdir(parents=True)
+        (run_dir / "progress.csv").write_text(f"step,time_s\n1000,{hours * 3600.0}\n")  # 1000 updates to go
+        planned.append(((sweep.RunSpec("CarRun", "CARL", seed, 5.0), [], run_dir), 2000))
+    assert queue.time_left(planned, 2).startswith("about 5.0 h of updates, the last run ending after about 3.0 h at 2")
+    assert "ending after about 5.0 h at 1 at a time" in queue.time_left(planned, 1)
 
 
 def test_workers_below_one_are_refused():
