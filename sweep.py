@@ -65,14 +65,14 @@ PRESETS = {
 EQ5 = ["--threshold", "kappa"]
 # method name -> (script, extra options; "{mk}" is the preset's M = K, data variant)
 METHODS = {
-    "CARL": ("carl.py", EQ5, "all"),
+    "CARL": ("carl.py", [*EQ5], "all"),
     "CARL-Vmax": ("carl.py", [*EQ5, "--penalty", "vmax"], "all"),  # Table 3
     "HardFilter": ("carl.py", [*EQ5, "--hard-filter"], "all"),  # Table 6
     "CARL-MK": ("carl.py", [*EQ5, "--cost-updates", "{mk}", "--backbone-updates", "{mk}"], "all"),  # Fig. 1
     "TD3-BC": ("carl.py", ["--no-cost"], "all"),
     "BC-Safe": ("baselines.py", ["--method", "bc-safe"], "all"),
     "TD3-BC-Lag": ("baselines.py", ["--method", "lagrangian"], "all"),
-    "CARL-unsafe-data": ("carl.py", EQ5, "unsafe"),  # Table 5: trained on episodes with cost > kappa only
+    "CARL-unsafe-data": ("carl.py", [*EQ5], "unsafe"),  # Table 5: trained on episodes with cost > kappa only
 }
 DEFAULT_METHODS = list(METHODS)
 # the FQE variants the cost critic's fix was chosen from (docs/cost_critic.md)

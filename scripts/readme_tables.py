@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import sweep  # noqa: E402
+
 BUDGET = "docs/results/paper/budget.md"
 SIDE_BY_SIDE = "docs/results/table1_side_by_side/paper.md"
 CPU = "docs/results/cpu_readme/safety.md"
@@ -40,16 +41,14 @@ REPORTS = {BUDGET: "--export docs/results/paper",
 README_TABLE = "the README's table"  # made by readme_table() from BUDGET and PAPER_CSV
 # file -> the tables it holds
 TARGETS = {"README.md": [README_TABLE], "docs/results.md": list(REPORTS)}
+SUMMARY = re.compile(r"^(Safe on|Same verdict as the paper's): .*?\d+ of \d+\.")  # the report's line, in a paragraph
+WIDTH = 117  # the prose lines
 
 
 def others(carl_here: str) -> list[str]:
     """budget.md's methods that are candidates for "best other safe" beside `carl_here`: the other threshold rule
     and TD3-BC-Lag."""
     return [method for method in (*sweep.RULE_METHODS, "TD3-BC-Lag") if method != carl_here]
-
-
-SUMMARY = re.compile(r"^(Safe on|Same verdict as the paper's): .*?\d+ of \d+\.")  # the report's line, in a paragraph
-WIDTH = 117  # the prose lines
 
 
 def table_and_summary(report_text: str) -> tuple[list[str], str]:
