@@ -40,10 +40,11 @@ def refused(main, argv: list[str], capsys, code: int = 2) -> str:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> Path:
-    """A dataset and three finished runs on it, 20 updates each: CARL, CARL on IQL, and TD3-BC-Lag."""
+    """A dataset and three finished runs on it, 20 updates each: CARL (Eq. 5 as written, whatever the default),
+    CARL on IQL, and TD3-BC-Lag."""
     root = tmp_path_factory.mktemp("runs")
     data = write_dataset(root / "tiny.hdf5")
-    for name, main, extra in (("carl", carl.main, []), ("iql", carl.main, ["--backbone", "iql"]),
+    for name, main, extra in (("carl", carl.main, ["--threshold", "kappa"]), ("iql", carl.main, ["--backbone", "iql"]),
                               ("lag", baselines.main, ["--method", "lagrangian"])):
         main(["--dataset", str(data), *SMALL, *extra, "--steps", "20", "--out", str(root / name)])
     return root

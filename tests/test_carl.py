@@ -224,7 +224,7 @@ def test_relabel_replaces_exactly_the_rewards_above_threshold(rewards, data, thr
 
 
 def test_thresholds_and_penalties():
-    cfg = carl.Config(cost_limit=5.0)
+    cfg = carl.Config(cost_limit=5.0, threshold="kappa")
     assert carl.relabel_budget(cfg, 200) == 5.0
     discounted = carl.relabel_budget(carl.Config(cost_limit=5.0, threshold="discounted"), 200)
     assert discounted == pytest.approx(5.0 * (1 - 0.99 ** 200) / (0.01 * 200))
@@ -680,8 +680,8 @@ def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estima
             "costs": (rng.uniform(size=n) < 0.2).astype(float), "terminals": np.zeros(n),
             "timeouts": (np.arange(n) % horizon == horizon - 1).astype(float)}
     path, out = world.save_dataset(tmp_path / "mine.hdf5", data), tmp_path / "run"
-    carl.main(["--task", "custom", "--dataset", str(path), "--cost-limit", "3", *SMALL, "--steps", "40",
-               "--eval-every", "20", "--out", str(out)])
+    carl.main(["--task", "custom", "--dataset", str(path), "--cost-limit", "3", "--threshold", "kappa", *SMALL,
+               "--steps", "40", "--eval-every", "20", "--out", str(out)])
     result = json.loads((out / "eval.json").read_text())
     assert result["first_states"] == 4 and result["budget"] == 3.0 and result["task"] == "custom"
     assert "safe" not in result and "norm_cost_mean" not in result  # nothing measured

@@ -150,7 +150,7 @@ def test_carl_relabels_the_same_way_on_both_backbones(dataset):
     cost_q = torch.linspace(0, 10, 64)
     seen = {}
     for name in ("td3bc", "iql"):
-        cfg = carl.Config(backbone=name, hidden=16, steps=10, device="cpu", cost_limit=5.0)
+        cfg = carl.Config(backbone=name, hidden=16, steps=10, device="cpu", cost_limit=5.0, threshold="kappa")
         learner, _ = carl.make_carl(cfg, CAR_RUN, data, torch.device("cpu"), torch.Generator().manual_seed(0))
         assert type(learner) is carl.CARL and type(learner.backbone) is carl.BACKBONES[name]
         assert learner.actor is learner.backbone.actor

@@ -16,7 +16,8 @@ from conftest import png_size, sigint_as_in, write_dataset
 EXPORTED_RUN = sweep.ROOT / "docs" / "results" / "paper" / "CarRun" / "CARL" / "kappa5" / "seed10"  # a finished run
 
 
-def test_sweep_runs_skips_finished_and_reports(tmp_path, capsys):
+def test_sweep_runs_skips_finished_and_reports(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(sweep, "default_carl", lambda: "CARL")  # the paper's CARL beside this sweep's
     dataset = write_dataset(tmp_path / "tiny.hdf5")
     out = tmp_path / "sweep"
     argv = ["--preset", "smoke", "--methods", "CARL", "TD3-BC-Lag", "CARL-unsafe-data", "--cost-limits", "10",
@@ -112,7 +113,8 @@ def test_every_carl_label_names_its_threshold_rule_so_a_new_default_leaves_its_r
     assert command[command.index("--threshold") + 1] == "kappa" and "iql" in command
 
 
-def test_paper_table_sets_each_verdict_beside_the_papers_and_counts_agreement():
+def test_paper_table_sets_each_verdict_beside_the_papers_and_counts_agreement(monkeypatch):
+    monkeypatch.setattr(sweep, "default_carl", lambda: "CARL")  # the paper's CARL beside these rows' CARL
     budget = {"steps": 200_000, "batch_size": 512}
     rows = [row("CARL", 0.6, 0.5) | budget, row("CARL", 0.8, 0.9, seed=20) | budget, row("CPQ", 0.1, 3.0) | budget,
             row("TD3-BC", 0.9, 3.0) | budget, row("CARL", 0.2, 1.5) | budget | {"task": "BallRun"}]
