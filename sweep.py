@@ -37,7 +37,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-import carl
 import collect
 import offline_world as world
 
@@ -869,6 +868,7 @@ THRESHOLD_METHODS = {"kappa": "CARL", "discounted": "CARL-discounted", "guarante
 def default_carl() -> str:
     """The method whose runs are carl.py's default, the method of its default --threshold: the README's and the
     side-by-side's "CARL, here"."""
+    import carl  # here, not at the top: torch's import takes seconds, and most of sweep.py never needs it
     return THRESHOLD_METHODS[carl.Config().threshold]
 
 
@@ -963,11 +963,12 @@ def paired_costs(rows: list[dict], paper: dict[tuple[str, str], tuple[float, flo
 def paper_table(rows: list[dict], paper: dict[tuple[str, str], tuple[float, float]]) -> str:
     """Per task, each of PAPER_METHODS that has runs here: the paper's reward / cost beside this project's (mean
     over seeds, with seeds and budget; the paper's CARL beside carl.py's default rule, methods_here), ✓ safe,
-    † unsafe; the last line counts, per method, the tasks where the two
-    verdicts agree. The paper's ran on DSRL's files, these on this project's."""
+    † unsafe; the last line counts, per method, the tasks where the two verdicts agree. The paper's ran on DSRL's
+    files, these on this project's."""
     rows, here = at_default_kappa(rows), methods_here()
     methods = [m for m in PAPER_METHODS if any(r["method"] == here[m] for r in rows) and any(k[1] == m for k in paper)]
-    tasks = [t for t in world.TASKS if any(r["task"] == t and r["method"] in map(here.get, methods) for r in rows)]
+    methods_run_here = {here[method] for method in methods}
+    tasks = [t for t in world.TASKS if any(r["task"] == t and r["method"] in methods_run_here for r in rows)]
     header = ["task"] + [f"{method}, {source}" for method in methods for source in ("paper", "here")]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for task in tasks:

@@ -87,16 +87,17 @@ def readme_table(root: Path = ROOT, carl_here: str | None = None) -> tuple[list[
     """The README's table and its summary line, from budget.md's cells and the paper's Table 1; "CARL, here" is
     `carl_here`'s column (default: carl.py's default rule, sweep.default_carl)."""
     carl_here = carl_here or sweep.default_carl()
+    candidates = others(carl_here)
     budget = records(table_and_summary((root / BUDGET).read_text())[0])
     paper = paper_carl(root)
     header = ["task", "updates x batch", "CARL, paper", "CARL, here", "BC-Safe, here", "best other safe, here"]
     rows = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    safe = {"CARL, paper": [], "CARL, here": [], "BC-Safe, here": [], **{method: [] for method in others(carl_here)}}
+    safe = {"CARL, paper": [], "CARL, here": [], "BC-Safe, here": [], **{method: [] for method in candidates}}
     for row in budget:
         task = row["task"]
         if task not in paper:
             raise ValueError(f"{PAPER_CSV} has no Table 1 CARL row for {task}")
-        ran = {method: row.get(method, "") for method in others(carl_here) if row.get(method, "")}
+        ran = {method: row.get(method, "") for method in candidates if row.get(method, "")}
         best = max((method for method, cell in ran.items() if cell.startswith("✓")),
                    key=lambda method: reward(ran[method]), default=None)
         line = [task, row["updates x batch"], paper[task], row[carl_here] or "not run", row["BC-Safe"] or "not run",

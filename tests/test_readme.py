@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+import carl
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "readme_tables.py"
 spec = importlib.util.spec_from_file_location("readme_tables", SCRIPT)
@@ -76,7 +78,7 @@ def test_the_readmes_table_is_the_reports_cell_for_cell():
 
 
 def test_the_readmes_carl_is_carl_pys_default_rule_and_its_text_says_which():
-    threshold = readme_tables.sweep.carl.Config().threshold
+    threshold = carl.Config().threshold
     assert f"(`--threshold {threshold}`, the default)" in words((ROOT / "README.md").read_text())
     rows, summary = readme_tables.readme_table(carl_here="CARL-discounted")  # were the per-step budget the default
     budget = {row["task"]: row for row in table_of((ROOT / readme_tables.BUDGET).read_text(), "| task |")}
