@@ -72,13 +72,14 @@ class Config:
                                             "tasks, 10 on Safety-Gymnasium tasks)")
     penalty: str = option("rmax", "the rule for Eq. 5's relabeled reward: -R_max (R_max the largest |reward| in "
                                   "the data) or -V_max = -R_max/(1-gamma) (Table 3)", choices=["rmax", "vmax"])
-    threshold: str = option("kappa", "the rule for what Q_c is compared with: kappa (Eq. 5 as the paper writes "
-                                     "it; the default until the paper-budget comparison decides, docs/results.md), "
-                                     "the per-step discounted kappa(1-g^T)/((1-g)T) (OSRL's conversion of an "
-                                     "episode budget, which the paper's own CARL rows match on the Velocity "
-                                     "tasks), or guaranteed: kappa/(1+(T-1)(1-g)), the largest bound on Q_c that "
-                                     "keeps an episode's expected cost within kappa (tabular/episode_cost.py)",
-                            choices=["kappa", "discounted", "guaranteed"])
+    threshold: str = option("discounted", "the rule for what Q_c is compared with: discounted, the per-step "
+                                          "budget kappa(1-g^T)/((1-g)T) (OSRL's conversion of an episode budget, "
+                                          "which the paper's own CARL rows match on the Velocity tasks; the "
+                                          "default, by the paper-budget comparison of docs/results.md), kappa "
+                                          "(Eq. 5 as the paper writes it), or guaranteed: kappa/(1+(T-1)(1-g)), "
+                                          "the largest bound on Q_c that keeps an episode's expected cost within "
+                                          "kappa (tabular/episode_cost.py)",
+                            choices=["discounted", "kappa", "guaranteed"])
     cost_updates: int = option(1, "M: FQE steps per iteration")
     backbone_updates: int = option(1, "K: backbone steps per iteration (TD3-BC's actor still steps every "
                                       "--policy-delay of them)")
@@ -410,8 +411,9 @@ BACKBONES: dict[str, Callable[..., Backbone]] = {"td3bc": TD3BC, "iql": IQL}
 # CARL (Algorithm 1): per minibatch, one FQE step on Q_c, the Eq. 5 relabel, one backbone step
 # ----------------------------------------------------------------------------------------------
 def relabel_budget(cfg: Config, horizon: int) -> float:
-    """The number Q_c(s, a) is compared with in Eq. 5, by the --threshold rule: kappa itself (Eq. 2 and 5), the
-    per-step discounted budget kappa (1 - gamma^T) / ((1 - gamma) T) of OSRL-style critics, or the guaranteeing
+    """The number Q_c(s, a) is compared with in Eq. 5, by the --threshold rule: the per-step discounted budget
+    kappa (1 - gamma^T) / ((1 - gamma) T) of OSRL-style critics (the default), kappa itself (Eq. 2 and 5 as the
+    paper writes them), or the guaranteeing
     budget kappa / (1 + (T - 1)(1 - gamma)): a policy whose true Q_c is under it at every state it reaches has
     an expected episode cost of at most kappa, where Q_c <= kappa allows (1 + (T - 1)(1 - gamma)) kappa."""
     if cfg.threshold == "kappa":
@@ -507,7 +509,7 @@ class CARL:
         return metrics
 
     def relabel(self, batch: dict[str, torch.Tensor], unsafe: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Eq. 5: r stays where Q_c(s, a) <= kappa; where it is above, r := -R_max."""
+        """Eq. 5: r stays where Q_c(s, a) <= the budget; where it is above, r := -R_max."""
         return dict(batch, rewards=torch.where(unsafe, -self.penalty_size, batch["rewards"]))
 
     def backbone_step(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
