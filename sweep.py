@@ -59,8 +59,8 @@ PRESETS = {
                        "--log-every", "50", "--checkpoint-every", "100"], "steps": 200, "seeds": [10], "mk": 100},
 }
 
-# Eq. 5 as written. Each CARL label names its threshold rule, so that its runs keep the rule its committed rows ran
-# under whatever carl.py's default is.
+# Eq. 5 as written. Each CARL label, and TD3-BC-Lag (whose multiplier holds Q_c to the same budget), names its
+# threshold rule, so that its runs keep the rule its committed rows ran under whatever carl.py's default is.
 EQ5 = ["--threshold", "kappa"]
 # method name -> (script, extra options; "{mk}" is the preset's M = K, data variant)
 METHODS = {
@@ -70,7 +70,7 @@ METHODS = {
     "CARL-MK": ("carl.py", [*EQ5, "--cost-updates", "{mk}", "--backbone-updates", "{mk}"], "all"),  # Fig. 1
     "TD3-BC": ("carl.py", ["--no-cost"], "all"),
     "BC-Safe": ("baselines.py", ["--method", "bc-safe"], "all"),
-    "TD3-BC-Lag": ("baselines.py", ["--method", "lagrangian"], "all"),
+    "TD3-BC-Lag": ("baselines.py", ["--method", "lagrangian", *EQ5], "all"),
     "CARL-unsafe-data": ("carl.py", [*EQ5], "unsafe"),  # Table 5: trained on episodes with cost > kappa only
 }
 DEFAULT_METHODS = list(METHODS)

@@ -28,7 +28,7 @@ BUILD = ["collect.py", "--task", "CarRun", "--env-steps", "20000", "--seed", "0"
 SHORT = ["--task", "CarRun", "--seed", "10", "--threads", "1", "--batch-size", "128", "--eval-every", "150",
          "--eval-episodes", "2", "--log-every", "50", "--checkpoint-every", "150"]
 RUNS = {"CARL": ["carl.py", *SHORT, "--threshold", "kappa", "--steps", "300"],  # Eq. 5 as written, whatever the default
-        "TD3-BC-Lag": ["baselines.py", "--method", "lagrangian", *SHORT, "--steps", "300"],
+        "TD3-BC-Lag": ["baselines.py", "--method", "lagrangian", *SHORT, "--threshold", "kappa", "--steps", "300"],
         "COptiDICE": ["osrl_baselines.py", "--method", "coptidice", *SHORT, "--steps", "150"]}
 BLOCK = 1000  # rows per block hash: a difference is located to its first block
 

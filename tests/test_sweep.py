@@ -108,6 +108,8 @@ def test_every_carl_label_names_its_threshold_rule_so_a_new_default_leaves_its_r
     rules = {name: args[args.index("--threshold") + 1] for name, args in relabelling.items() if "--threshold" in args}
     assert set(rules) == set(relabelling)
     assert {name for name, rule in rules.items() if rule != "kappa"} == {"CARL-discounted", "CARL-guaranteed"}
+    lagrangian = sweep.METHODS["TD3-BC-Lag"][1]  # its multiplier holds Q_c to the same budget
+    assert lagrangian[lagrangian.index("--threshold") + 1] == "kappa"
     spec = sweep.RunSpec("CarRun", "CARL-IQL", 10, 5.0)
     command = sweep.command_for(spec, sweep.PRESETS["smoke"], Path("d.hdf5"), Path("out"), None)
     assert command[command.index("--threshold") + 1] == "kappa" and "iql" in command
