@@ -413,9 +413,9 @@ BACKBONES: dict[str, Callable[..., Backbone]] = {"td3bc": TD3BC, "iql": IQL}
 def relabel_budget(cfg: Config, horizon: int) -> float:
     """The number Q_c(s, a) is compared with in Eq. 5, by the --threshold rule: the per-step discounted budget
     kappa (1 - gamma^T) / ((1 - gamma) T) of OSRL-style critics (the default), kappa itself (Eq. 2 and 5 as the
-    paper writes them), or the guaranteeing
-    budget kappa / (1 + (T - 1)(1 - gamma)): a policy whose true Q_c is under it at every state it reaches has
-    an expected episode cost of at most kappa, where Q_c <= kappa allows (1 + (T - 1)(1 - gamma)) kappa."""
+    paper writes them), or the guaranteeing budget kappa / (1 + (T - 1)(1 - gamma)): a policy whose true Q_c is
+    under it at every state it reaches has an expected episode cost of at most kappa, where Q_c <= kappa allows
+    (1 + (T - 1)(1 - gamma)) kappa."""
     if cfg.threshold == "kappa":
         return cfg.cost_limit
     if cfg.threshold == "guaranteed":
