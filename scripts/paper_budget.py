@@ -232,18 +232,31 @@ def updates_done(run_dir: Path) -> int:
     return int(row["step"]) if row else 0
 
 
-def seconds_per_update(spec: sweep.RunSpec, run_dir: Path) -> float | None:
+def seconds_per_update(spec: sweep.RunSpec, run_dir: Path, command: list[str]) -> float | None:
     """The run's own wall seconds per update so far (evaluations included), else the median of its method's other
-    runs in the same sweep directory; None where none has a progress.csv row yet."""
+    runs in the same sweep directory, else of those at the same batch size in the sweep directories beside it (a
+    sweep on other files, such as paper_dsrl_range beside paper); None where none has a progress.csv row yet."""
     def rate(directory: Path) -> float | None:
         row = last_row(directory)
         return float(row["time_s"]) / int(row["step"]) if row and int(row["step"]) > 0 else None
 
-    own = rate(run_dir)
-    if own is not None:
-        return own
-    others = sorted(r for d in run_dir.parents[3].glob(f"*/{spec.method}/*/*") if (r := rate(d)) is not None)
-    return others[len(others) // 2] if others else None
+    def median(directories) -> float | None:
+        rates = sorted(r for d in directories if (r := rate(d)) is not None)
+        return rates[len(rates) // 2] if rates else None
+
+    sweep_dir = run_dir.parents[3]
+    batch = command[command.index("--batch-size") + 1] if "--batch-size" in command else None
+    beside = (d for d in sweep_dir.parent.glob(f"*/*/{spec.method}/*/*")
+              if d.parents[3] != sweep_dir and batch is not None and batch_size_of(d) == batch)
+    return rate(run_dir) or median(sweep_dir.glob(f"*/{spec.method}/*/*")) or median(beside)
+
+
+def batch_size_of(run_dir: Path) -> str | None:
+    """The batch size a run's config.json records, as its command line writes it; None without one."""
+    try:
+        return str(json.loads((run_dir / "config.json").read_text())["batch_size"])
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def time_left(planned: list[tuple[tuple, int]], workers: int) -> str:
@@ -251,8 +264,8 @@ def time_left(planned: list[tuple[tuple, int]], workers: int) -> str:
     all, and when the last one ends where each run goes to the first worker free, in order, as the pool takes them
     (a long run late in the order ends last, whatever the mean says)."""
     worker_ends, unknown = [0.0] * workers, set()
-    for (spec, _, run_dir), steps in planned:
-        rate = seconds_per_update(spec, run_dir)
+    for (spec, command, run_dir), steps in planned:
+        rate = seconds_per_update(spec, run_dir, command)
         if rate is None:
             unknown.add(spec.method)
             continue

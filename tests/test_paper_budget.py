@@ -258,6 +258,23 @@ def test_the_time_left_is_that_of_the_pool_taking_the_runs_in_order(tmp_path):
     assert "ending after about 5.0 h at 1 at a time" in queue.time_left(planned, 1)
 
 
+def test_a_sweep_without_a_rate_borrows_its_methods_rate_at_the_same_batch_size_beside_it(tmp_path):
+    """A run on the cut files has no rate of its own nor a sibling's in its sweep: it takes the median of its
+    method's runs at its batch size in the sweep directories beside it (1 h per 1000 updates), not the faster
+    batch-256 run's."""
+    for sweep_name, batch, hours in [("paper", 512, 1), ("cpu", 256, 0.1)]:
+        done = sweep.RunSpec("CarRun", "CARL", 10, 5.0).directory(tmp_path / sweep_name)
+        done.mkdir(parents=True)
+        (done / "progress.csv").write_text(f"step,time_s\n1000,{hours * 3600.0}\n")
+        (done / "config.json").write_text(json.dumps({"batch_size": batch}))
+    spec = sweep.RunSpec("BallCircle", "CARL", 10, 5.0)
+    planned = [((spec, ["carl.py", "--batch-size", "512"], spec.directory(tmp_path / "cut")), 2000)]
+    assert queue.time_left(planned, 1).startswith("about 2.0 h of updates")
+    other = sweep.RunSpec("BallCircle", "BC-Safe", 10, 5.0)
+    planned = [((other, ["baselines.py", "--batch-size", "512"], other.directory(tmp_path / "cut")), 2000)]
+    assert "no rate yet for BC-Safe, not counted" in queue.time_left(planned, 1)
+
+
 def test_workers_below_one_are_refused():
     with pytest.raises(SystemExit) as stop:
         queue.main(["--workers", "0"])
