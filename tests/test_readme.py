@@ -87,7 +87,7 @@ def test_the_readmes_carl_is_carl_pys_default_rule_and_its_text_says_which():
         assert row["CARL, here"] == (report["CARL-discounted"] or "not run")
         assert "CARL-discounted" not in row["best other safe, here"]
     assert readme_tables.others("CARL-discounted") == ["CARL", "TD3-BC-Lag"]
-    assert summary.startswith("Safe on: CARL, paper 10 of 10; CARL, here ") and "; CARL " in summary
+    assert summary.startswith("Safe on: CARL, paper 11 of 12; CARL, here ") and "; CARL " in summary
 
 
 def test_the_readmes_install_and_test_lines_are_the_ones_ci_runs():
