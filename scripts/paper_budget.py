@@ -247,15 +247,15 @@ def seconds_per_update(spec: sweep.RunSpec, run_dir: Path, command: list[str]) -
     sweep_dir = run_dir.parents[3]
     batch = command[command.index("--batch-size") + 1] if "--batch-size" in command else None
     beside = (d for d in sweep_dir.parent.glob(f"*/*/{spec.method}/*/*")
-              if d.parents[3] != sweep_dir and batch is not None and batch_size_of(d) == batch)
+              if d.parents[3] != sweep_dir and batch_size_of(d) == batch) if batch else ()
     return rate(run_dir) or median(sweep_dir.glob(f"*/{spec.method}/*/*")) or median(beside)
 
 
 def batch_size_of(run_dir: Path) -> str | None:
     """The batch size a run's config.json records, as its command line writes it; None without one."""
     try:
-        return str(json.loads((run_dir / "config.json").read_text())["batch_size"])
-    except (OSError, ValueError, KeyError):
+        return str(sweep.read_json(run_dir / "config.json", {"batch_size": int})["batch_size"])
+    except world.DataError:
         return None
 
 
