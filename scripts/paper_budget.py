@@ -15,7 +15,7 @@
      seeds 20 and 30 where its seed 10 is close (a normalized cost of 0.5-2, or any of its last five evaluations
      over 1); then the default rule on the eight Safety-Gymnasium navigation tasks at the cpu preset
      (bench_runs/cpu_sg; seeds 20 and 30 where seed 10 took under 15 minutes) and at the paper's 400k on CarCircle1
-     and PointGoal1; last, the default rule on the three files cut to DSRL's reward range.
+     and PointGoal1; last, the default rule on the three files cut to DSRL's reward range (DroneCircle first).
 
 A run counts as finished where its sweep folder or its exported copy (docs/results/<sweep>/, the committed rows)
 has an eval.json of its updates: a new machine does not run the committed runs again.
@@ -174,7 +174,9 @@ def plan(paper: Path, osrl: Path, sg: Path | None = None, dsrl_range: Path | Non
                    Stage("cpu", sg, SG_NAVIGATION, [rule], [10]),
                    Stage("cpu", sg, quick_tasks(sg, rule, SG_NAVIGATION), [rule], [20, 30]),
                    Stage("paper", paper, ["CarCircle1", "PointGoal1"], [rule], [10]),
-                   Stage("paper", dsrl_range, cut_tasks, [rule], [10], data="dsrl")]
+                   # DroneCircle first: CarRun's and BallCircle's runs were carried part-done, and the longest
+                   # run left starting first ends the three soonest on two cores
+                   Stage("paper", dsrl_range, ["DroneCircle", "CarRun", "BallCircle"], [rule], [10], data="dsrl")]
     return stages
 
 

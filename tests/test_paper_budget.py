@@ -294,12 +294,13 @@ def test_after_the_decision_come_safety_gymnasium_and_the_files_cut_to_dsrls_ran
     stages = queue.plan(tmp_path, tmp_path / "osrl", sg, cut)
     assert queue.Stage("cpu", sg, ["PointCircle1"], ["CARL-discounted"], [20, 30]) in stages  # under 15 min
     cut_tasks = ["CarRun", "BallCircle", "DroneCircle"]
-    assert stages[-1] == queue.Stage("paper", cut, cut_tasks, ["CARL-discounted"], [10], data="dsrl")
+    longest_left_first = ["DroneCircle", "CarRun", "BallCircle"]
+    assert stages[-1] == queue.Stage("paper", cut, longest_left_first, ["CARL-discounted"], [10], data="dsrl")
     assert queue.Stage("paper", cut, cut_tasks, ["BC-Safe"], [10], data="dsrl") in stages  # before the decision too
     (spec, command, _), _ = queue.jobs_to_run([stages[-1]])[0]
-    assert command[2:5] == ["--build-then-run", "CarRun:dsrl", "--"]
+    assert command[2:5] == ["--build-then-run", "DroneCircle:dsrl", "--"]
     data = command[command.index("--dataset") + 1]
-    assert data == str(world.cached_dataset_path(world.TASKS["CarRun"])).replace(".hdf5", "-dsrl-range.hdf5")
+    assert data == str(world.cached_dataset_path(world.TASKS["DroneCircle"])).replace(".hdf5", "-dsrl-range.hdf5")
 
 
 def test_a_cut_to_dsrls_range_is_made_once_from_the_tasks_file(monkeypatch):
