@@ -33,8 +33,10 @@ inflight/, committed) and brings them back when it starts on a new machine; a re
 machine rebuilt the same data file (carl.py checks its sha256; at its next start the queue sets a run on another
 file aside, renamed <seed>.on-<sha256>, to start again), and a finished run's carried copy is removed.
 
-Finished runs are skipped and interrupted ones resume from their checkpoints (a build from its own): rerun the same
-command to go on. SIGTERM or Ctrl-C stops it; running runs and builds save a checkpoint first. A run that fails
+Finished runs are skipped and interrupted ones resume from their checkpoints: rerun the same command to go on. An
+interrupted build starts again from 0 instead: a build resumed from its checkpoints gives another file than the one
+run through (docs/datasets.md), and the queue's runs belong on the rows' files. SIGTERM or Ctrl-C stops it; running
+runs save a checkpoint first. A run that fails
 is reported with its last output line and not retried until the next start, and the queue then exits 1.
 
     mkdir -p logs && nohup python scripts/paper_budget.py --carry inflight > logs/paper_budget.log 2>&1 &
@@ -289,9 +291,20 @@ def build_once(task: str, learners_at_a_time: int) -> None:
         with path.with_name(path.name + ".lock").open("w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             if not path.exists():
+                discard_interrupted_build(path)
                 collect.main(["--task", task, "--no-progress", "--parallel", str(learners_at_a_time)])
     except world.Terminated:  # while it waited for the lock
         raise SystemExit(143)
+
+
+def discard_interrupted_build(path: Path) -> None:
+    """An interrupted build's checkpoints deleted: resumed from them, the build would give another file than the
+    recipe's, one that no committed row and no carried run was trained on."""
+    partial = collect.partial_dir(path)
+    if partial.exists():
+        print(f"{path.name}: building again from 0, not from the interrupted build's checkpoints in {partial} "
+              "(a resumed build is another file)", file=sys.stderr)
+        shutil.rmtree(partial)
 
 
 def cut_to_dsrl_range_once(task: str) -> None:

@@ -130,6 +130,17 @@ def test_a_missing_dataset_is_built_once_one_learner_at_a_time_then_the_run_take
     assert built == [["--task", "CarRun", "--no-progress", "--parallel", "1"]] and ran == [["/bin/echo", "run"]] * 2
 
 
+def test_an_interrupted_build_starts_again_from_0_not_from_its_checkpoints(monkeypatch, capsys):
+    partial = collect.partial_dir(collect.find_dataset("CarRun", build=False))
+    partial.mkdir(parents=True)
+    (partial / "learner0.json").write_text("{}")
+    seen = []
+    monkeypatch.setattr(collect, "main", lambda argv: (seen.append(partial.exists()), carrun_dataset()))
+    monkeypatch.setattr(queue.os, "execv", lambda program, command: None)
+    queue.build_then_run("CarRun", ["/bin/echo", "run"])
+    assert seen == [False] and "building again from 0" in capsys.readouterr().err
+
+
 def test_a_dataset_the_first_two_runs_share_is_built_first_with_a_learner_per_core(tmp_path, monkeypatch):
     built = []
     monkeypatch.setattr(collect, "main", lambda argv: (built.append(argv), carrun_dataset()))
