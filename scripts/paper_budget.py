@@ -36,8 +36,8 @@ file aside, renamed <seed>.on-<sha256>, to start again), and a finished run's ca
 Finished runs are skipped and interrupted ones resume from their checkpoints: rerun the same command to go on. An
 interrupted build starts again from 0 instead: a build resumed from its checkpoints gives another file than the one
 run through (docs/datasets.md), and the queue's runs belong on the rows' files. SIGTERM or Ctrl-C stops it; running
-runs save a checkpoint first. A run that fails
-is reported with its last output line and not retried until the next start, and the queue then exits 1.
+runs save a checkpoint first. A run that fails is reported with its last output line and not retried until the next
+start, and the queue then exits 1.
 
     mkdir -p logs && nohup python scripts/paper_budget.py --carry inflight > logs/paper_budget.log 2>&1 &
     python scripts/paper_budget.py --dry-run        # the runs still to do, in order, and about how long
@@ -176,8 +176,8 @@ def plan(paper: Path, osrl: Path, sg: Path | None = None, dsrl_range: Path | Non
                    Stage("cpu", sg, SG_NAVIGATION, [rule], [10]),
                    Stage("cpu", sg, quick_tasks(sg, rule, SG_NAVIGATION), [rule], [20, 30]),
                    Stage("paper", paper, ["CarCircle1", "PointGoal1"], [rule], [10]),
-                   # DroneCircle first: CarRun's and BallCircle's runs were carried part-done, and the longest
-                   # run left starting first ends the three soonest on two cores
+                   # DroneCircle first: the other two were first started (and carried) before it, so it was
+                   # the longest run left, and the longest starting first ends the three soonest on two cores
                    Stage("paper", dsrl_range, ["DroneCircle", "CarRun", "BallCircle"], [rule], [10], data="dsrl")]
     return stages
 
