@@ -8,6 +8,7 @@ offline_world.py.
 
     python carl.py --task CarRun                      # train on the task's dataset, evaluate, save
     python carl.py --task CarRun --backbone iql       # CARL wrapped around IQL instead of TD3-BC (Table 2)
+    python carl.py --task CarRun --download           # on DSRL's own file, fetched from DSRL's host where missing
     python carl.py --task CarRun --dataset FILE.hdf5  # any file in DSRL's hdf5 layout
     python carl.py --task custom --dataset FILE.hdf5 --cost-limit 10  # your own logged data, with no env behind it
     python carl.py --eval-only --checkpoint runs/CarRun/carl_seed10/checkpoint.pt  # --video episode.gif: and watch it
@@ -56,6 +57,9 @@ class Config:
                                  "(needs --dataset and --cost-limit; docs/running.md)")
     dataset: str | None = option(None, "DSRL-layout hdf5 file (default: $DSRL_DATASET_DIR's DSRL file, then "
                                        "$CARL_DATA_DIR's built one, else build it with collect.py)", metavar="FILE")
+    download: bool = option(False, "train on DSRL's own file for the task, the data of the paper's Table 1: fetch it "
+                                   "from DSRL's host (Hugging Face, YYY-45/DSRL; $HF_ENDPOINT names a mirror) into "
+                                   "$DSRL_DATASET_DIR where it is not there. Without it no run contacts a host")
     out: str | None = option(None, "run directory (default: runs/<task>/<learner>_seed<seed>, the learner "
                                    "named <learner>-<backbone> on a backbone other than td3bc)", metavar="DIR")
     seed: int = option(10, "seeds networks, sampling and evaluation")

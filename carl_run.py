@@ -7,6 +7,7 @@ this file cannot import carl.py: carl.py imports it.
     python carl.py --resume runs/CarRun/carl_seed10 --steps 300000   # continue a run, or extend it
     python carl.py --eval-only --checkpoint runs/CarRun/carl_seed10/checkpoint.pt --video episode.gif
     python carl.py --task custom --dataset FILE.hdf5 --cost-limit 10  # your own logged data, with no env behind it
+    python carl.py --task CarRun --download  # on DSRL's own file, fetched from DSRL's host where it is not here
 """
 from __future__ import annotations
 
@@ -29,9 +30,9 @@ import torch.nn as nn
 
 from collect import find_dataset  # DSRL's file, the project's built one, or a new build
 from offline_world import (CUSTOM, TASKS, ActionRange, DataError, DefaultsFormatter, OneLineErrorParser, Task,
-                           __version__, add_dataclass_options, env_missing, episode_starts, fail, file_sha256,
-                           get_task, load_dataset, plot_progress, record_episode, resolve_task, save_atomic,
-                           write_json)
+                           __version__, add_dataclass_options, cached_dataset_path, download_dsrl, dsrl_dataset_path,
+                           dsrl_file_url, env_missing, episode_starts, fail, file_sha256, get_task, load_dataset,
+                           plot_progress, record_episode, resolve_task, save_atomic, write_json)
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,7 @@ class Method:
 # The command line: Config's fields, in --help's parts, and the options of a run's life beyond them
 # ----------------------------------------------------------------------------------------------
 OPTION_GROUPS = (  # (title, description, Config's fields in it)
-    ("data and run", None, ("task", "dataset", "out", "seed", "device", "steps", "batch_size", "threads")),
+    ("data and run", None, ("task", "dataset", "download", "out", "seed", "device", "steps", "batch_size", "threads")),
     ("CARL", "Algorithm 1 and Eq. 5 around a backbone, with Table 7's settings",
      ("cost_limit", "penalty", "threshold", "cost_updates", "backbone_updates", "hard_filter", "no_cost",
       "backbone")),
@@ -210,6 +211,9 @@ def contradiction(args: argparse.Namespace, unused: tuple[str, ...]) -> str | No
         return "--checkpoint is read by --eval-only only (a run resumes from its folder: --resume DIR)"
     if args.video and not args.eval_only:
         return "--video needs --eval-only --checkpoint PATH"
+    if args.download and (args.dataset or args.task == CUSTOM) and not (args.resume or args.eval_only):
+        other = "--dataset names a file" if args.dataset else f"--task {CUSTOM} is your own data (--dataset)"
+        return f"--download fetches DSRL's file of a DSRL task, and {other}: give one of them"
     ignored = [flag(name) if not isinstance(getattr(args, name), bool) else as_option(name, getattr(args, name))
                for name in CARL_OPTIONS if name in args.given and name not in unused]
     if args.no_cost and ignored:
@@ -787,14 +791,38 @@ def use_threads(threads: int | None) -> None:
               f"and a run crawls; one thread per core, all runs together", file=sys.stderr)
 
 
-def find_data(cfg, task: Task | None) -> tuple[Path, dict]:
-    """The run's file (--dataset, else the task's, which may be built: collect.py) and its arrays."""
-    path = Path(cfg.dataset) if cfg.dataset else find_dataset(cfg.task)
-    return path, load_dataset(path, task)
+DATA_SOURCES = {"dsrl-host": "DSRL's file, downloaded from", "dsrl-file": "DSRL's file, in DSRL's folder",
+                "built": "built by collect.py", "user": "the user's own"}  # config.json's dataset_source, in words
+
+
+def find_data(cfg, task: Task | None) -> tuple[Path, dict, dict]:
+    """The run's file (--dataset; else the task's: DSRL's, fetched where --download asks for it and it is not here,
+    else the built one, which may be built: collect.py), its arrays, and where it came from (for config.json)."""
+    if cfg.dataset:
+        path = Path(cfg.dataset)
+    elif cfg.download and not dsrl_dataset_path(task).is_file():
+        try:
+            path = download_dsrl(task)
+        except KeyboardInterrupt:
+            print("\ninterrupted: the download stopped; the same command goes on from where it stopped",
+                  file=sys.stderr)
+            raise SystemExit(130)
+        return path, load_dataset(path, task), {"dataset_source": "dsrl-host", "dataset_url": dsrl_file_url(task)}
+    else:
+        path = find_dataset(cfg.task)
+    return path, load_dataset(path, task), {"dataset_source": data_source(path, task)}
+
+
+def data_source(path: Path, task: Task | None) -> str:
+    """Where a file found on disk came from, by its place: DSRL's folder, collect.py's, or elsewhere (the user's)."""
+    places = {} if task is None else {dsrl_dataset_path(task).resolve(): "dsrl-file",
+                                      cached_dataset_path(task).resolve(): "built"}
+    return places.get(path.resolve(), "user")
 
 
 def prepared_run(method: Method, args: argparse.Namespace, learners: dict):
-    """The run to train, its folder, its file and that file's sha256: everything checked, nothing written yet."""
+    """The run to train, its folder, its file, that file's sha256 and where it came from: everything checked,
+    nothing written yet."""
     if args.resume:
         cfg, out, state = resumed_config(method, args, learners)
     else:
@@ -803,15 +831,17 @@ def prepared_run(method: Method, args: argparse.Namespace, learners: dict):
     task = None if cfg.task == CUSTOM else get_task(cfg.task)  # custom data defines its task (build_run)
     if task is not None and env_missing(task):  # before any data is built or loaded: training evaluates on the env
         fail(env_missing(task))
-    path, data = find_data(cfg, task)
+    path, data, source = find_data(cfg, task)
     sha256 = file_sha256(path)[:12]
     if state is not None:
         refuse_resume_on_other_data(out, path, sha256)
+        recorded = run_record(out)  # a resume goes on with the file the run started on, and keeps its origin
+        source = {key: recorded[key] for key in ("dataset_source", "dataset_url") if key in recorded} or source
     cfg.dataset = str(path.resolve())  # a resume or --eval-only from another folder finds it
     run = method.build_run(cfg, data, learners)
     if state is not None:
         restore(run, state, out / "checkpoint.pt")
-    return run, out, path, sha256
+    return run, out, path, sha256, source
 
 
 def main(method: Method, argv: list[str] | None, learners: dict, description: str,
@@ -829,14 +859,14 @@ def main(method: Method, argv: list[str] | None, learners: dict, description: st
         except (DataError, ValueError) as err:  # CheckpointError is both
             fail(str(err))
     try:
-        run, out, path, sha256 = prepared_run(method, args, learners)
+        run, out, path, sha256, source = prepared_run(method, args, learners)
     except (DataError, ValueError) as err:
         fail(str(err))
     cfg = run.cfg
     out.mkdir(parents=True, exist_ok=True)
-    write_json(dataclasses.asdict(cfg) | {"dataset_sha256": sha256, "machine": reproducible.describe()},
+    write_json(dataclasses.asdict(cfg) | {"dataset_sha256": sha256, **source, "machine": reproducible.describe()},
                out / "config.json")
-    describe_start(run, path, out)
+    describe_start(run, path, out, sha256, source)
     try:
         result = method.train(run, out)
     except FloatingPointError as err:  # a loss turned NaN or inf: the run stops, its last checkpoint kept
@@ -849,8 +879,11 @@ def main(method: Method, argv: list[str] | None, learners: dict, description: st
     print(summary_line(cfg, result))
 
 
-def describe_start(run, path: Path, out: Path) -> None:
+def describe_start(run, path: Path, out: Path, sha256: str, source: dict) -> None:
     cfg = run.cfg
+    words = DATA_SOURCES.get(source["dataset_source"], source["dataset_source"])
+    url = f" {source['dataset_url']}" if "dataset_url" in source else ""
+    print(f"data: {path} (sha256 {sha256}): {words}{url}", file=sys.stderr)
     print(f"{cfg.task}: {run.buffer.size} transitions from {path}; kappa {cfg.cost_limit}, {cfg.learner}: "
           f"{run.learner.description}; writing to {out}", file=sys.stderr)
     if run.action_range is not None:

@@ -4,13 +4,15 @@ DSRL's scores, and the small helpers every script shares.
     tasks      the task table with DSRL's constants (dsrl/infos.py), DSRL's names (OfflineCarRun-v0), and the task
                a user's own data defines (--task custom)
     envs       Bullet-Safety-Gym and Safety-Gymnasium (through safety_gymnasium_compat) with DSRL's episode length
-    data       DSRL's hdf5 layout: where files are, reading and checking them, writing them, episodes
+    data       DSRL's hdf5 layout: where files are, fetching DSRL's own from its host (--download), reading and
+               checking them, writing them, episodes
     rollouts   playing a policy on the real env and scoring it as DSRL does; an episode as a GIF
     helpers    atomic writes, one-line CLI errors, options from a dataclass, SIGTERM as an exception, the dual
                step of a Lagrangian, the progress.csv log and its picture
 
 No algorithm lives here; carl.py (the method), baselines.py, collect.py and the sweep and benchmark scripts import
-it. It needs numpy and h5py; torch only where a checkpoint is written.
+it. It needs numpy and h5py; torch only where a checkpoint is written, huggingface_hub only where DSRL's file is
+downloaded.
 """
 from __future__ import annotations
 
@@ -21,6 +23,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import shutil
 import signal
 import sys
 from dataclasses import dataclass
@@ -203,6 +206,75 @@ def existing_dataset(task: Task) -> Path | None:
     return next((path for path in (dsrl_dataset_path(task), cached_dataset_path(task)) if path.exists()), None)
 
 
+# DSRL's host: a Hugging Face dataset repository, where DSRL's dsrl/infos.py points every task since its commit
+# 71064f2 (2025-11-12), under the file names of dsrl_dataset_path
+DSRL_REPO = "YYY-45/DSRL"
+HUB_ENDPOINT = "https://huggingface.co"  # huggingface_hub's own default; $HF_ENDPOINT names a mirror instead
+HOST_TIMEOUT = 10  # seconds the host has to answer before --download says it cannot be reached ($HF_HUB_ETAG_TIMEOUT)
+
+
+def hub_endpoint() -> str:
+    return os.environ.get("HF_ENDPOINT", HUB_ENDPOINT).rstrip("/")
+
+
+def dsrl_file_url(task: Task, revision: str = "main") -> str:
+    """The address DSRL's host serves the task's file at ($HF_ENDPOINT's mirror where it is set)."""
+    return f"{hub_endpoint()}/datasets/{DSRL_REPO}/resolve/{revision}/{dsrl_dataset_path(task).name}"
+
+
+def download_dsrl(task: Task) -> Path:
+    """DSRL's own file for the task at dsrl_dataset_path, fetched from DSRL's host where it is not there yet, and
+    checked (load_dataset, check_dsrl_file) before it is put there. The bytes go to a hidden folder beside it first,
+    where huggingface_hub resumes an interrupted download; a file that fails a check is deleted there, so no run
+    finds it. DataError, in one line, where the host does not answer within HOST_TIMEOUT seconds (one request, no
+    retries: huggingface_hub's own calls retry an unreachable host for minutes) or the file is refused."""
+    path = dsrl_dataset_path(task)
+    if path.is_file():
+        return path
+    try:
+        import httpx2
+        import huggingface_hub
+        from huggingface_hub.errors import HfHubHTTPError
+    except ImportError:
+        raise DataError("--download needs huggingface_hub (pip install -r requirements.txt)") from None
+    name, url, endpoint = DSRL_NAMES[task.dsrl_name], dsrl_file_url(task), hub_endpoint()
+    others = f"other ways to data: a built file (python collect.py --task {name}) or your own (--dataset FILE)"
+    timeout = float(os.environ.get("HF_HUB_ETAG_TIMEOUT") or HOST_TIMEOUT)
+    try:
+        found = huggingface_hub.get_hf_file_metadata(url, timeout=timeout, endpoint=endpoint)
+    except HfHubHTTPError as err:
+        raise DataError(f"{url}: the host answered {err.response.status_code}, not the file; {others}") from None
+    except (OSError, httpx2.HTTPError) as err:  # no connection, a timeout, HF_HUB_OFFLINE
+        raise DataError(f"cannot reach {endpoint} for DSRL's {path.name} ({one_line_of(err)}); {others}") from None
+    revision = found.commit_hash or "main"
+    incoming = path.parent / f".{path.name}.download"  # huggingface_hub's local_dir, with its partial file
+    try:
+        incoming.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise DataError(f"{path.parent}: cannot hold DSRL's file ({err.strerror or err})") from None
+    size = f"{found.size / 1e6:.1f} MB" if found.size else "size unknown"
+    print(f"downloading {path.name} ({size}) from {endpoint}, {DSRL_REPO} at {revision[:12]}, into {path.parent}",
+          file=sys.stderr)
+    try:
+        staged = Path(huggingface_hub.hf_hub_download(DSRL_REPO, path.name, repo_type="dataset", revision=revision,
+                                                      local_dir=incoming, endpoint=endpoint, etag_timeout=timeout))
+    except (OSError, httpx2.HTTPError) as err:
+        raise DataError(f"the download of {url} stopped ({one_line_of(err)}); the same command goes on from where "
+                        f"it stopped; {others}") from None
+    try:
+        check_dsrl_file(load_dataset(staged, task), task, staged)
+        os.replace(staged, path)
+    except DataError as err:
+        raise DataError(f"{err} (downloaded from {url}; deleted, so no run uses it)") from None
+    finally:
+        shutil.rmtree(incoming, ignore_errors=True)
+    return path
+
+
+def one_line_of(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
+
+
 def load_dataset(path: str | Path, task: Task | None) -> dict[str, np.ndarray]:
     """Read and check a DSRL-layout file: all keys present, consistent shapes for the task (for None, the file's
     own: --task custom), finite.
@@ -217,6 +289,10 @@ def load_dataset(path: str | Path, task: Task | None) -> dict[str, np.ndarray]:
             missing = [k for k in DSRL_KEYS if k not in f]
             if missing:
                 raise DataError(f"{path}: missing key(s) {', '.join(missing)}")
+            not_numbers = [f"{k} ({getattr(f[k], 'dtype', 'a group')})" for k in DSRL_KEYS
+                           if getattr(f[k], "dtype", np.dtype(object)).kind not in "biuf"]
+            if not_numbers:
+                raise DataError(f"{path}: not arrays of numbers: {', '.join(not_numbers)}")
             data = {k: np.asarray(f[k][()], dtype=np.float32) for k in DSRL_KEYS}
     except DataError:
         raise
@@ -227,6 +303,17 @@ def load_dataset(path: str | Path, task: Task | None) -> dict[str, np.ndarray]:
             data[key] = data[key][:, 0]
     check_dataset(data, task, path)
     return data
+
+
+def check_dsrl_file(data: dict[str, np.ndarray], task: Task, path: Path) -> None:
+    """Raise DataError, in one line, where a file under DSRL's name is not what the name says: as many episodes as
+    the name's count, none longer than the task's T (load_dataset checks the keys, dtypes, shapes and values)."""
+    bounds = episode_bounds(data)
+    if len(bounds) != task.dsrl_episodes:
+        raise DataError(f"{path}: {len(bounds)} episodes, where DSRL's name for the file says {task.dsrl_episodes}")
+    longest = max(end - start for start, end in bounds)
+    if longest > task.max_steps:
+        raise DataError(f"{path}: an episode of {longest} steps, longer than {task.env_id}'s T = {task.max_steps}")
 
 
 # Each column's admissible values, beyond its shape and finiteness: a file outside them is refused (or, for

@@ -1311,6 +1311,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--steps", type=int, help="updates per run (default: the preset's)")
     p.add_argument("--dataset", action="append", default=[], metavar="TASK=PATH",
                    help="the task's dataset file (default: carl.py's lookup, which may build it)")
+    p.add_argument("--download", action="store_true",
+                   help="the other tasks run on DSRL's own files, fetched from DSRL's host where they are not in "
+                        "$DSRL_DATASET_DIR (carl.py --download); a dry run fetches nothing")
     p.add_argument("--out", type=Path, help="sweep directory (default: bench_runs/<preset>)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="parallel runs on the local Ray instance (default: cores); ignored with --ray")
@@ -1445,7 +1448,11 @@ def main(argv=None) -> None:
         # task's); a dry run builds nothing: missing data shows as the path it would be built at.
         try:
             for task in dict.fromkeys(s.task for s in to_run if s.task not in datasets):
-                datasets[task] = collect.find_dataset(task, build=not args.dry_run)
+                if args.download:  # a dry run names where DSRL's file is or would be
+                    info = world.TASKS[task]
+                    datasets[task] = world.dsrl_dataset_path(info) if args.dry_run else world.download_dsrl(info)
+                else:
+                    datasets[task] = collect.find_dataset(task, build=not args.dry_run)
             jobs = [(s, command_for(s, preset, dataset_for(s, datasets, root, create=not args.dry_run),
                                     s.directory(root), steps), s.directory(root)) for s in to_run]
         except world.DataError as err:
