@@ -102,19 +102,34 @@ class CollectConfig:
     lagrange_max: float = 50.0
     ppo_gamma: float = 0.99  # the learner's discount (PPO and its reward normalization)
     reward_range: str = "all"  # "dsrl": keep only episodes with reward in DSRL's [R_min, R_max] of the task
+    recipe: str = "ppo-lag"  # "dsrl": DSRL's own learner and schedule (dsrl_recipe.py) instead of the PPO learners
+    epochs: int | None = None  # recipe "dsrl": epochs (None: DSRL's); its schedule shrinks in proportion
+    step_per_epoch: int | None = None  # recipe "dsrl": env steps per epoch (None: DSRL's 10k)
 
     def steps_total(self) -> int:
+        if self.recipe == "dsrl":
+            return self.dsrl_recipe().env_steps
         return self.env_steps if self.env_steps is not None else DEFAULT_ENV_STEPS[self.task]
+
+    def dsrl_recipe(self):
+        import dsrl_recipe
+
+        return dsrl_recipe.recipe_for(self.task, self.epochs, self.step_per_epoch)
 
     def target_episodes(self, task: world.Task) -> int:
         return task.dsrl_episodes if self.episodes is None else self.episodes
 
 
+# DSRL's recipe keeps its episodes as DSRL's process_dataset.py does: a 60 x 50 grid over cost x reward, one learner.
+DSRL_RECIPE_SETTINGS = {"cost_bins": 60, "reward_bins": 50, "workers": 1}
+
+
 def task_config(task_name: str, **options) -> CollectConfig:
-    """A build's settings: CollectConfig's defaults, the task's TASK_BUILD_SETTINGS, then the `options` that
-    are not None."""
+    """A build's settings: CollectConfig's defaults, the recipe's or the task's own settings (DSRL_RECIPE_SETTINGS,
+    TASK_BUILD_SETTINGS), then the `options` that are not None."""
     given = {key: value for key, value in options.items() if value is not None}
-    return CollectConfig(task=task_name, **{**TASK_BUILD_SETTINGS.get(task_name, {}), **given})
+    own = DSRL_RECIPE_SETTINGS if given.get("recipe") == "dsrl" else TASK_BUILD_SETTINGS.get(task_name, {})
+    return CollectConfig(task=task_name, **{**own, **given})
 
 
 @dataclass
@@ -370,14 +385,32 @@ def open_partial(partial: Path, cfg: CollectConfig) -> list[int]:
     if state["config"] != settings:
         raise RuntimeError(f"{partial} holds the checkpoints of a build with other settings; remove it, or build "
                            f"with the same settings to resume it")
-    steps = [LearnerCheckpoints(partial, i).steps() for i in range(cfg.workers)]
+    steps = [LearnerCheckpoints(partial, i).steps() for i in range(cfg.workers)] if cfg.recipe != "dsrl" else \
+        [dsrl_recipe_steps(partial)]
     partial.mkdir(parents=True, exist_ok=True)
     world.write_json(state | {"resumes": state["resumes"] + [steps] * any(steps)}, manifest)
     return steps
 
 
+def dsrl_recipe_steps(partial: Path) -> int:
+    """The env steps of DSRL's recipe at its last checkpoint in `partial` (0 before the first)."""
+    import dsrl_recipe
+
+    rows = dsrl_recipe.read_rows(partial / dsrl_recipe.FRONTIER)
+    return int(rows[-1]["env_steps"]) if rows and (partial / dsrl_recipe.CHECKPOINT).exists() else 0
+
+
+def collect_dsrl_recipe(cfg: CollectConfig, progress: bool, partial: Path | None) -> list[Episode]:
+    """DSRL's learner and schedule (dsrl_recipe.py): the episodes its trajectory buffer holds at the end, in order;
+    with `partial`, checkpointed there every 10 epochs and resumed from the last checkpoint."""
+    import dsrl_recipe
+
+    episodes, _ = dsrl_recipe.collect(cfg.task, cfg.dsrl_recipe(), cfg.seed, partial, progress)
+    return [Episode(**episode, env_step=i) for i, episode in enumerate(episodes)]
+
+
 def has_checkpoints(partial: Path) -> bool:
-    return any(partial.glob("learner*.json"))
+    return any(partial.glob("learner*.json")) or (partial / "dsrl_recipe.pt").exists()
 
 
 def discard(partial: Path | None) -> None:
@@ -529,6 +562,14 @@ def episode_stats(episodes: list[Episode]) -> dict:
             "fraction_cost_above_5": float(np.mean(costs > 5))}
 
 
+def safe_frontier(episodes: list[Episode], task: world.Task) -> dict:
+    """Of the episodes within the task's κ: their count, and the best, best-tenth mean and mean normalized reward."""
+    import dsrl_recipe
+
+    return dsrl_recipe.safe_frontier(np.array([e.reward for e in episodes]), np.array([e.cost for e in episodes]),
+                                     task)
+
+
 def build_summary(task: world.Task, cfg: CollectConfig, collected: list[Episode], kept: list[Episode],
                   seconds: float) -> dict:
     best = max(e.reward for e in kept) if kept else float("nan")
@@ -537,6 +578,7 @@ def build_summary(task: world.Task, cfg: CollectConfig, collected: list[Episode]
             "grid": [cfg.cost_bins, cfg.reward_bins], "ppo_gamma": cfg.ppo_gamma,
             "cost_limit_sweeps": [list(learner_limits(cfg, task, i)) for i in range(len(cfg.limit_start))],
             "dataset": episode_stats(kept), "collected": episode_stats(collected),
+            "safe_frontier": safe_frontier(kept, task), "safe_frontier_collected": safe_frontier(collected, task),
             "dsrl_reward_max": task.return_max, "reward_max_vs_dsrl": best / task.return_max,
             "version": world.__version__, "machine": reproducible.describe()}
 
@@ -573,7 +615,14 @@ def summary_text(summary: dict) -> str:
             f"{summary['seconds']:.0f} s{resumed}; reward {d['reward_min']:.1f}..{d['reward_max']:.1f} "
             f"({summary['reward_max_vs_dsrl']:.0%} of DSRL's R_max), cost {d['cost_min']:.0f}..{d['cost_max']:.0f}; "
             f"episodes with cost <= 5/10/20/40: {fr['cost<=5']:.0%}/{fr['cost<=10']:.0%}/"
-            f"{fr['cost<=20']:.0%}/{fr['cost<=40']:.0%}")
+            f"{fr['cost<=20']:.0%}/{fr['cost<=40']:.0%}" + frontier_text(summary.get("safe_frontier")))
+
+
+def frontier_text(frontier: dict | None) -> str:
+    if not frontier or not frontier["episodes_within"]:
+        return ""
+    return (f"; within κ = {frontier['cost_limit']:g}: {frontier['episodes_within']} episodes, normalized reward best "
+            f"{frontier['best']:.2f}, best tenth {frontier['best_tenth_mean']:.2f}, mean {frontier['mean']:.2f}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -633,23 +682,36 @@ def described_stop(stop: BaseException, partial: Path | None) -> BaseException:
     return type(stop)(STOPPED + resume)
 
 
+def default_out(task: world.Task, recipe: str = "ppo-lag") -> Path:
+    """Where a build writes by default: the project's cache (where carl.py looks) for the PPO recipe, beside it
+    as <env id>.dsrl-recipe.hdf5 for DSRL's (train on it with --dataset)."""
+    cached = world.cached_dataset_path(task)
+    return cached if recipe == "ppo-lag" else cached.with_name(f"{task.env_id}.dsrl-recipe.hdf5")
+
+
 def build_dataset(task_name: str, out: Path | None = None, seed: int = 0, env_steps: int | None = None,
-                  workers: int = 2, episodes: int | None = None, progress: bool = True,
+                  workers: int | None = None, episodes: int | None = None, progress: bool = True,
                   reward_range: str = "all", source: Path | None = None, cost_bins: int | None = None,
-                  reward_bins: int | None = None, parallel: int | None = None) -> Path:
+                  reward_bins: int | None = None, parallel: int | None = None, recipe: str = "ppo-lag",
+                  epochs: int | None = None, step_per_epoch: int | None = None) -> Path:
     """Collect (or read `source`), filter and balance, write <out> (default: world.cached_dataset_path) and
     return its path. `parallel`: learners at a time (default: all `workers`); it changes the time, not the file.
+    `recipe`: "ppo-lag" (the PPO-Lagrangian learners) or "dsrl" (DSRL's own, dsrl_recipe.py, over `epochs` epochs
+    of `step_per_epoch` env steps; DSRL's where None).
 
     Raises world.DataError where <out> cannot be written (before anything starts), and KeyboardInterrupt or
     world.Terminated, with the line to print, when Ctrl-C or SIGTERM stops it; the learners have ended then."""
     task = world.get_task(task_name)
     cfg = task_config(task_name, seed=seed, env_steps=env_steps, workers=workers, episodes=episodes,
-                      reward_range=reward_range, cost_bins=cost_bins, reward_bins=reward_bins)
+                      reward_range=reward_range, cost_bins=cost_bins, reward_bins=reward_bins, recipe=recipe,
+                      epochs=epochs, step_per_epoch=step_per_epoch)
+    if recipe == "dsrl" and (env_steps is not None or workers not in (None, 1)):
+        raise ValueError("DSRL's recipe is one learner over epochs: give --epochs, not --env-steps or --workers")
     if cfg.cost_bins < 1 or cfg.reward_bins < 1:
         raise ValueError("cost_bins and reward_bins must be >= 1")
     if cfg.steps_total() < 1 or cfg.workers < 1 or (parallel is not None and parallel < 1):
         raise ValueError("env_steps, workers and parallel must be >= 1")
-    out = Path(out) if out is not None else world.cached_dataset_path(task)
+    out = Path(out) if out is not None else default_out(task, recipe)
     if problem := output_problem(out):
         raise world.DataError(problem)
     partial = None if source else partial_dir(out)
@@ -669,7 +731,12 @@ def run_build(task: world.Task, cfg: CollectConfig, out: Path, source: Path | No
         print(f"resuming the build from its checkpoints in {partial} (learners at "
               f"{', '.join(f'{steps:,}' for steps in resumed_at)} env steps)", file=sys.stderr)
     try:
-        collected = episodes_from_file(source, task) if source else collect_episodes(cfg, progress, partial, parallel)
+        if source:
+            collected = episodes_from_file(source, task)
+        elif cfg.recipe == "dsrl":
+            collected = collect_dsrl_recipe(cfg, progress, partial)
+        else:
+            collected = collect_episodes(cfg, progress, partial, parallel)
     except BaseException:
         if partial and not has_checkpoints(partial):
             discard(partial)  # nothing to resume from: leave nothing behind
@@ -690,12 +757,18 @@ def run_build(task: world.Task, cfg: CollectConfig, out: Path, source: Path | No
     summary = build_summary(task, cfg, collected, kept, time.time() - start)
     if partial:  # each resume: the learners' env steps at the checkpoints it went on from
         summary["resumed_at_env_steps"] = json.loads((partial / "build.json").read_text())["resumes"]
+    if cfg.recipe == "dsrl":
+        summary = {key: value for key, value in summary.items() if key not in ("ppo_gamma", "cost_limit_sweeps")}
+        summary |= dsrl_recipe_summary(cfg, partial)
     kept_mask = np.zeros(len(collected), dtype=bool)
     kept_mask[keep] = True
     attrs = {"task": cfg.task, "env_id": task.env_id, "seed": cfg.seed, "env_steps": cfg.steps_total(),
              "episodes": len(kept), "reward_range": cfg.reward_range, "grid": f"{cfg.cost_bins}x{cfg.reward_bins}",
              "version": world.__version__,
              "builder": "collect.py (SB3 PPO-Lagrangian)"}
+    if cfg.recipe == "dsrl":
+        attrs |= {"builder": "collect.py --recipe dsrl (FSRL TRPO-Lagrangian, DSRL's schedule)",
+                  "epochs": cfg.dsrl_recipe().epochs}
     if source:
         summary |= {"source": Path(source).name, "source_sha256": world.file_sha256(source)}
         attrs |= {"builder": "collect.py --source (filtered)", "source": Path(source).name,
@@ -707,6 +780,15 @@ def run_build(task: world.Task, cfg: CollectConfig, out: Path, source: Path | No
     discard(partial)
     print(summary_text(summary), file=sys.stderr)
     return out
+
+
+def dsrl_recipe_summary(cfg: CollectConfig, partial: Path | None) -> dict:
+    """What a build by DSRL's recipe adds to its summary: the recipe, and the safe frontier of the learner's
+    trajectory buffer at each checkpoint (frontier.csv of its partial folder)."""
+    import dsrl_recipe
+
+    rows = dsrl_recipe.read_rows(partial / dsrl_recipe.FRONTIER) if partial else []
+    return {"recipe": dsrl_recipe.describe(cfg.dsrl_recipe()), "frontier_by_checkpoint": rows}
 
 
 def write_together(writers: dict) -> None:
@@ -775,8 +857,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--env-steps", type=int,
                    help="env steps, all learners together (default per task: "
                         + ", ".join(f"{k} {v:,}" for k, v in DEFAULT_ENV_STEPS.items()) + ")")
-    p.add_argument("--workers", type=int, default=2,
-                   help="learners, each its own process and seed; part of the data's settings (default: 2)")
+    p.add_argument("--workers", type=int,
+                   help="learners, each its own process and seed; part of the data's settings (default: 2; "
+                        "DSRL's recipe is one learner)")
     p.add_argument("--parallel", type=int, metavar="N",
                    help="learners running at a time, one CPU core each (default: all of --workers); fewer takes "
                         "longer and writes the same file, for a machine whose other cores are busy")
@@ -792,6 +875,15 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--reward-bins", type=int,
                    help=f"reward axis of the balancing grid, over the episodes' reward range (default: "
                         f"{grid_defaults('reward_bins')})")
+    p.add_argument("--recipe", choices=["ppo-lag", "dsrl"], default="ppo-lag",
+                   help="how the episodes are collected: ppo-lag (default; the README table's files): two SB3 "
+                        "PPO-Lagrangian learners under swept cost limits; dsrl: DSRL's own, FSRL's TRPO-Lagrangian "
+                        "under DSRL's held-then-swept limit, checkpointed every 10 epochs (dsrl_recipe.py; 10M-54M "
+                        "env steps, many hours)")
+    p.add_argument("--epochs", type=int,
+                   help="--recipe dsrl: epochs of 10k env steps (default: DSRL's, e.g. CarRun 1000); fewer shrink "
+                        "the held and swept parts of the schedule in proportion")
+    p.add_argument("--step-per-epoch", type=int, help=argparse.SUPPRESS)  # tests: tiny DSRL-recipe builds
     p.add_argument("--source", type=Path, metavar="FILE",
                    help="filter and balance the episodes of this DSRL-layout file instead of collecting new ones")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -804,8 +896,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         world.fail(world.env_missing(world.TASKS[args.task]), p.prog)
     if args.env_steps is not None and args.env_steps < 1:
         p.error("--env-steps must be >= 1")
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         p.error("--workers must be >= 1")
+    if args.recipe == "dsrl":
+        import dsrl_recipe
+
+        if args.task not in dsrl_recipe.RECIPES:
+            p.error(f"--recipe dsrl: DSRL's settings are written down here for {', '.join(dsrl_recipe.RECIPES)}")
+        if args.env_steps is not None or args.workers not in (None, 1) or args.source:
+            p.error("--recipe dsrl trains one learner for --epochs epochs; --env-steps, --workers and --source "
+                    "are the PPO recipe's")
+    elif args.epochs is not None or args.step_per_epoch is not None:
+        p.error("--epochs and --step-per-epoch are DSRL's recipe's (--recipe dsrl)")
+    if any(value is not None and value < 1 for value in (args.epochs, args.step_per_epoch)):
+        p.error("--epochs and --step-per-epoch must be >= 1")
     if args.parallel is not None and args.parallel < 1:
         p.error("--parallel must be >= 1")
     if args.episodes is not None and args.episodes < 0:
@@ -816,7 +920,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         p.error(f"--source {args.source}: no such file")
     if args.source and args.out is None:
         p.error("--source needs --out (the default path is the task's collected dataset)")
-    out = Path(args.out) if args.out else world.cached_dataset_path(world.TASKS[args.task])
+    out = Path(args.out) if args.out else default_out(world.TASKS[args.task], args.recipe)
     if problem := output_problem(out):
         p.error(f"--out {problem}" if args.out else f"{problem}; give another --out")
     return args
@@ -831,7 +935,8 @@ def main(argv: list[str] | None = None) -> None:
         path = build_dataset(args.task, out=Path(args.out) if args.out else None, seed=args.seed,
                              env_steps=args.env_steps, workers=args.workers, episodes=args.episodes,
                              progress=not args.no_progress, reward_range=args.reward_range, source=args.source,
-                             cost_bins=args.cost_bins, reward_bins=args.reward_bins, parallel=args.parallel)
+                             cost_bins=args.cost_bins, reward_bins=args.reward_bins, parallel=args.parallel,
+                             recipe=args.recipe, epochs=args.epochs, step_per_epoch=args.step_per_epoch)
     except (KeyboardInterrupt, world.Terminated) as stop:
         exit_stopped(stop)
     except (RuntimeError, ValueError, OSError, world.DataError) as err:
