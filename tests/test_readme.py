@@ -92,7 +92,7 @@ def test_the_readmes_carl_is_carl_pys_default_rule_and_its_text_says_which():
 
 def test_the_readmes_install_and_test_lines_are_the_ones_ci_runs():
     readme = (ROOT / "README.md").read_text()
-    block = readme.split("```bash\n", 1)[1].split("```", 1)[0].splitlines()
+    block = readme.split("```bash\n", 1)[1].split("```", 1)[0].replace(" \\\n  ", " ").splitlines()  # continued lines
     ci = [line.split("#")[0].strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
           if line.startswith(("pip ", "python -m pytest"))]
     assert block == [line.replace(" -q ", " ", 1) if line.startswith("pip") else line for line in ci]
