@@ -814,10 +814,13 @@ def find_data(cfg, task: Task | None) -> tuple[Path, dict, dict]:
 
 
 def data_source(path: Path, task: Task | None) -> str:
-    """Where a file found on disk came from, by its place: DSRL's folder, collect.py's, or elsewhere (the user's)."""
-    places = {} if task is None else {dsrl_dataset_path(task).resolve(): "dsrl-file",
-                                      cached_dataset_path(task).resolve(): "built"}
-    return places.get(path.resolve(), "user")
+    """Where a file found on disk came from, by its place: DSRL's file, collect.py's folder (its default build and
+    the ones beside it, such as DSRL's recipe's), or elsewhere (the user's)."""
+    if task is not None and path.resolve() == dsrl_dataset_path(task).resolve():
+        return "dsrl-file"
+    if task is not None and path.resolve().parent == cached_dataset_path(task).resolve().parent:
+        return "built"
+    return "user"
 
 
 def prepared_run(method: Method, args: argparse.Namespace, learners: dict):

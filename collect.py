@@ -402,7 +402,7 @@ def dsrl_recipe_steps(partial: Path) -> int:
 
 def collect_dsrl_recipe(cfg: CollectConfig, progress: bool, partial: Path | None) -> list[Episode]:
     """DSRL's learner and schedule (dsrl_recipe.py): the episodes its trajectory buffer holds at the end, in order;
-    with `partial`, checkpointed there every 10 epochs and resumed from the last checkpoint."""
+    with `partial`, checkpointed there every 5 epochs and resumed from the last checkpoint."""
     import dsrl_recipe
 
     episodes, _ = dsrl_recipe.collect(cfg.task, cfg.dsrl_recipe(), cfg.seed, partial, progress)
@@ -878,7 +878,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--recipe", choices=["ppo-lag", "dsrl"], default="ppo-lag",
                    help="how the episodes are collected: ppo-lag (default; the README table's files): two SB3 "
                         "PPO-Lagrangian learners under swept cost limits; dsrl: DSRL's own, FSRL's TRPO-Lagrangian "
-                        "under DSRL's held-then-swept limit, checkpointed every 10 epochs (dsrl_recipe.py; 10M-54M "
+                        "under DSRL's held-then-swept limit, checkpointed every 5 epochs (dsrl_recipe.py; 10M-54M "
                         "env steps, many hours)")
     p.add_argument("--epochs", type=int,
                    help="--recipe dsrl: epochs of 10k env steps (default: DSRL's, e.g. CarRun 1000); fewer shrink "

@@ -376,7 +376,7 @@ def load_checkpoint(partial: Path) -> dict | None:
 
 
 def collect(task_name: str, recipe: Recipe, seed: int, partial: Path | None, progress: bool = True,
-            checkpoint_every: int = 10) -> tuple[list[dict[str, np.ndarray]], list[dict]]:
+            checkpoint_every: int = 5) -> tuple[list[dict[str, np.ndarray]], list[dict]]:
     """Train DSRL's agent for recipe.epochs epochs and return the episodes its TrajectoryBuffer holds at the end
     and the frontier rows measured at each checkpoint. With `partial`, checkpoints every `checkpoint_every` epochs
     there (and at the end) and goes on from the last one."""

@@ -15,7 +15,12 @@
      seeds 20 and 30 where its seed 10 is close (a normalized cost of 0.5-2, or any of its last five evaluations
      over 1); then the default rule on the eight Safety-Gymnasium navigation tasks at the cpu preset
      (bench_runs/cpu_sg; seeds 20 and 30 where seed 10 took under 15 minutes) and at the paper's 400k on CarCircle1
-     and PointGoal1; last, the default rule on the three files cut to DSRL's reward range (DroneCircle first).
+     and PointGoal1; last, the default rule on the three files cut to DSRL's reward range (DroneCircle first);
+  5. files built by DSRL's own recipe (collect.py --recipe dsrl, DSRL_RECIPE_EPOCHS; bench_runs/paper_dsrl_recipe),
+     a pair of tasks at a time, the 10M-step ones of DSRL's recipe first: BC-Safe at seeds 10, 20, 30 and the
+     default rule at seed 10 on each, once its file's best episode within κ is within 0.05 of DSRL's; then the
+     default rule's seeds 20 and 30 where its seed 10 is close. These builds resume from their checkpoints (to the
+     file of one run through), and --carry carries them too: stopped builds' checkpoints and finished files.
 
 A run counts as finished where its sweep folder or its exported copy (docs/results/<sweep>/, the committed rows)
 has an eval.json of its updates: a new machine does not run the committed runs again.
@@ -80,7 +85,8 @@ class Stage:
     tasks: list[str]
     methods: list[str]
     seeds: list[int]
-    data: str = "all"  # "dsrl": the task's file cut to DSRL's reward range (collect.py --reward-range dsrl)
+    data: str = "all"  # "dsrl": the task's file cut to DSRL's reward range (collect.py --reward-range dsrl);
+    # "dsrl-recipe": the task's file built by DSRL's own recipe (collect.py --recipe dsrl, DSRL_RECIPE_EPOCHS)
 
 
 PAPER_TASKS = list(sweep.RULE_TASKS)  # the 8 Bullet tasks, AntVelocity, HalfCheetahVelocity
@@ -147,7 +153,34 @@ def quick_tasks(out: Path, method: str, tasks: list[str]) -> list[str]:
     return quick
 
 
-def plan(paper: Path, osrl: Path, sg: Path | None = None, dsrl_range: Path | None = None) -> list[Stage]:
+# Files built by DSRL's recipe: the epochs of each build (DSRL's 1000-5400 take 8-45 h a task on one core here), and
+# the best normalized reward within κ that DSRL's own file holds (read off DSRL's docs/CRplot-BulletSafetyGym.png at
+# cost <= 5), which a build must come within FRONTIER_SLACK of before runs train on it. The schedule shrinks with
+# the epochs; CarRun's frontier was 0.95 after 10 of DSRL's 1000 epochs, inside the held part of any of these.
+DSRL_RECIPE_EPOCHS = {"CarRun": 200, "BallRun": 200, "BallCircle": 200, "CarCircle": 200, "DroneRun": 200,
+                      "DroneCircle": 520, "AntRun": 520, "AntCircle": 1080}
+DSRL_FRONTIER = {"CarRun": 0.99, "CarCircle": 0.80, "AntRun": 0.72, "BallCircle": 0.69, "DroneRun": 0.60,
+                 "DroneCircle": 0.60, "AntCircle": 0.55, "BallRun": 0.32}
+FRONTIER_SLACK = 0.05
+# two tasks at a time, one build per core: the 10M-step tasks of DSRL's recipe first, then the longer ones
+DSRL_RECIPE_PAIRS = [("CarRun", "BallRun"), ("BallCircle", "CarCircle"), ("DroneRun", "DroneCircle"),
+                     ("AntRun", "AntCircle")]
+
+
+def dsrl_recipe_stages(out: Path) -> list[Stage]:
+    """BC-Safe (3 seeds) and the default rule's CARL (seed 10) at the paper's budget on each file built by DSRL's
+    recipe, a pair of tasks at a time and their runs interleaved, so that the pair's first two jobs build both
+    files side by side; then the default rule's seeds 20 and 30 where its seed 10 is close."""
+    stages = []
+    for pair in DSRL_RECIPE_PAIRS:
+        for method, seed in [("BC-Safe", 10), ("CARL-discounted", 10), ("BC-Safe", 20), ("BC-Safe", 30)]:
+            stages += [Stage("paper", out, [task], [method], [seed], data="dsrl-recipe") for task in pair]
+    close = close_tasks(out, "CARL-discounted", five_last=True)
+    return stages + [Stage("paper", out, close, ["CARL-discounted"], [20, 30], data="dsrl-recipe")]
+
+
+def plan(paper: Path, osrl: Path, sg: Path | None = None, dsrl_range: Path | None = None,
+         dsrl_recipe: Path | None = None) -> list[Stage]:
     """The queue's stages in order, with today's close verdicts."""
     stages = [Stage("paper", paper, BULLET, ["CARL"], [10])]
     for task in BULLET:
@@ -179,11 +212,14 @@ def plan(paper: Path, osrl: Path, sg: Path | None = None, dsrl_range: Path | Non
                    # DroneCircle first: the other two were first started (and carried) before it, so it was
                    # the longest run left, and the longest starting first ends the three soonest on two cores
                    Stage("paper", dsrl_range, ["DroneCircle", "CarRun", "BallCircle"], [rule], [10], data="dsrl")]
-    return stages
+    return stages + dsrl_recipe_stages(dsrl_recipe or paper.with_name("paper_dsrl_recipe"))
 
 
 def dataset_of(task: str, data: str) -> Path:
-    """The file a stage's runs of `task` train on: the task's own, or its cut to DSRL's reward range beside it."""
+    """The file a stage's runs of `task` train on: the task's own, its cut to DSRL's reward range beside it, or the
+    one built by DSRL's recipe beside it."""
+    if data == "dsrl-recipe":
+        return collect.default_out(world.TASKS[task], "dsrl")
     path = collect.find_dataset(task, build=False)
     return path if data == "all" else path.with_name(f"{path.stem}-dsrl-range.hdf5")
 
@@ -207,6 +243,17 @@ def jobs_to_run(stages: list[Stage], set_aside: bool = False) -> list[tuple[tupl
             job = (spec, [sys.executable, __file__, "--build-then-run", build, "--", *run], run_dir)
             jobs[run_dir] = (job, steps)
     return list(jobs.values())
+
+
+def build_of(command: list[str]) -> str:
+    """A job's build: TASK, TASK:dsrl (its cut to DSRL's reward range) or TASK:dsrl-recipe."""
+    return command[command.index("--build-then-run") + 1]
+
+
+def data_of(command: list[str]) -> Path:
+    """The file a job's run trains on."""
+    task, _, data = build_of(command).partition(":")
+    return dataset_of(task, data or "all")
 
 
 def set_aside_if_on_other_data(run_dir: Path, data: Path) -> None:
@@ -320,11 +367,47 @@ def cut_to_dsrl_range_once(task: str) -> None:
         raise SystemExit(143)
 
 
+def build_dsrl_recipe_once(task: str) -> None:
+    """The task's file by DSRL's recipe built if it is missing, under its lock, resumed from its checkpoints where
+    a build was stopped (a resumed DSRL-recipe build gives the file of one run through: dsrl_recipe.py); then its
+    safe frontier checked against DSRL's: SystemExit(1), in one line, where it falls short."""
+    signal.signal(signal.SIGTERM, world.raise_terminated)
+    path = dataset_of(task, "dsrl-recipe")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        with path.with_name(path.name + ".lock").open("w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if not path.exists():
+                collect.main(["--task", task, "--recipe", "dsrl", "--epochs", str(DSRL_RECIPE_EPOCHS[task]),
+                              "--no-progress"])
+    except world.Terminated:
+        raise SystemExit(143)
+    if problem := frontier_shortfall(task, path):
+        print(problem, file=sys.stderr)
+        raise SystemExit(1)
+
+
+def frontier_shortfall(task: str, path: Path) -> str | None:
+    """Why runs should not train on the built file: its best episode within κ more than FRONTIER_SLACK below DSRL's
+    (its summary.json's safe_frontier); None where it reaches DSRL's frontier."""
+    frontier = json.loads(path.with_name(path.name + ".summary.json").read_text())["safe_frontier"]
+    best, target = frontier["best"], DSRL_FRONTIER[task]
+    if best is None or best < target - FRONTIER_SLACK:
+        return (f"{path.name}: its best episode within κ scores {best if best is None else round(best, 2)}, more "
+                f"than {FRONTIER_SLACK} below DSRL's {target}; no run trains on it (more --epochs, or a look at "
+                f"its frontier.csv and scatter plot)")
+    return None
+
+
 def build_then_run(build: str, command: list[str]) -> None:
     """A job's body: the task's dataset built if it is missing (one learner at a time: the other core is the other
-    job's), for TASK:dsrl also its cut to DSRL's reward range, then the run in this process's place."""
+    job's), for TASK:dsrl also its cut to DSRL's reward range, for TASK:dsrl-recipe the file by DSRL's recipe
+    instead; then the run in this process's place."""
     task, _, data = build.partition(":")
-    build_once(task, 1)
+    if data == "dsrl-recipe":
+        build_dsrl_recipe_once(task)
+    else:
+        build_once(task, 1)
     if data == "dsrl":
         cut_to_dsrl_range_once(task)
     os.execv(command[0], command)
@@ -334,7 +417,9 @@ def build_shared_dataset_first(jobs: list[tuple], workers: int) -> None:
     """Where the round's first `workers` jobs all need one missing dataset, build it first with a learner per core
     (the same file as one at a time): inside the jobs, one would build it on one core and the others would wait."""
     tasks = {spec.task for spec, _, _ in jobs[:workers]}
-    if workers > 1 and len(jobs) >= workers and len(tasks) == 1:
+    own_files = any("--build-then-run" in command and build_of(command).endswith(":dsrl-recipe")
+                    for _, command, _ in jobs[:workers])  # DSRL's recipe is one learner: no second core to give
+    if workers > 1 and len(jobs) >= workers and len(tasks) == 1 and not own_files:
         task = tasks.pop()
         if not collect.find_dataset(task, build=False).exists():
             print(f"building {task}'s dataset, {workers} learners at a time, before its runs", file=sys.stderr)
@@ -363,6 +448,47 @@ def copy_run(source: Path, dest: Path) -> None:
     for name in CARRIED_FILES:
         if (source / name).is_file():
             shutil.copy2(source / name, dest / name)
+
+
+def dsrl_recipe_files() -> list[Path]:
+    return [dataset_of(task, "dsrl-recipe") for task in DSRL_RECIPE_EPOCHS]
+
+
+BUILT_FILES = ("", ".summary.json", ".png")  # a finished build: the hdf5 file, its summary and its scatter plot
+
+
+def bring_back_builds(carry: Path) -> None:
+    """DSRL-recipe builds carried in `carry`/builds: a finished file where there is none here, a stopped build's
+    checkpoints where none is as far here (a resumed DSRL-recipe build gives the file of one run through)."""
+    for path in dsrl_recipe_files():
+        carried = carry / "builds" / path.name
+        if carried.is_file() and not path.exists():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            for suffix in BUILT_FILES:
+                if carried.with_name(carried.name + suffix).is_file():
+                    shutil.copy2(carried.with_name(carried.name + suffix), path.with_name(path.name + suffix))
+            print(f"{path}: brought back from {carried}", file=sys.stderr)
+        partial, carried_partial = collect.partial_dir(path), collect.partial_dir(carried)
+        if not path.exists() and carried_partial.is_dir() and \
+                collect.dsrl_recipe_steps(carried_partial) > collect.dsrl_recipe_steps(partial):
+            shutil.rmtree(partial, ignore_errors=True)
+            shutil.copytree(carried_partial, partial)
+            print(f"{partial}: brought back at {collect.dsrl_recipe_steps(partial):,} env steps", file=sys.stderr)
+
+
+def carry_away_builds(carry: Path) -> None:
+    """Each DSRL-recipe file built here, and each stopped build's checkpoints, into `carry`/builds."""
+    for path in dsrl_recipe_files():
+        carried, partial = carry / "builds" / path.name, collect.partial_dir(path)
+        if path.is_file():
+            carried.parent.mkdir(parents=True, exist_ok=True)
+            for suffix in BUILT_FILES:
+                if path.with_name(path.name + suffix).is_file():
+                    shutil.copy2(path.with_name(path.name + suffix), carried.with_name(carried.name + suffix))
+            shutil.rmtree(collect.partial_dir(carried), ignore_errors=True)
+        elif partial.is_dir() and collect.dsrl_recipe_steps(partial) > 0:
+            shutil.rmtree(collect.partial_dir(carried), ignore_errors=True)
+            shutil.copytree(partial, collect.partial_dir(carried))
 
 
 def bring_back(carry: Path, outs: dict[str, Path]) -> None:
@@ -398,6 +524,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "(default: bench_runs/cpu_sg)")
     p.add_argument("--range-out", type=Path, default=ROOT / "bench_runs" / "paper_dsrl_range",
                    help="the runs on files cut to DSRL's reward range (default: bench_runs/paper_dsrl_range)")
+    p.add_argument("--recipe-out", type=Path, default=ROOT / "bench_runs" / "paper_dsrl_recipe",
+                   help="the runs on files built by DSRL's recipe (default: bench_runs/paper_dsrl_recipe)")
     p.add_argument("--workers", type=int, default=2, help="runs at a time (default: 2, one per core here)")
     p.add_argument("--carry", type=Path, metavar="DIR",
                    help="a folder that outlives the machine: its runs are brought back at the start, and the "
@@ -416,28 +544,29 @@ def main(argv=None) -> None:
     if argv[:1] == ["--build-then-run"]:  # a job's own body: --build-then-run TASK -- COMMAND ...
         build_then_run(argv[1], argv[3:])
     args = parse_args(argv)
-    outs = {out.name: out for out in (args.paper_out, args.osrl_out, args.sg_out, args.range_out)}
+    outs = {out.name: out for out in (args.paper_out, args.osrl_out, args.sg_out, args.range_out, args.recipe_out)}
     if args.carry and not args.dry_run:
         bring_back(args.carry, outs)
+        bring_back_builds(args.carry)
     attempted: set[Path] = set()  # a run that failed in one round is not retried in the next (rerun to retry it)
     try:
         run_queue(args, attempted)
     finally:
         if args.carry and not args.dry_run:
             carry_away(args.carry, outs, sorted(attempted))
+            carry_away_builds(args.carry)
 
 
 def run_queue(args: argparse.Namespace, attempted: set[Path]) -> None:
     """Rounds of the plan's runs not yet attempted, until none is left; `attempted` collects their folders."""
     failed = []
     while True:
-        stages = plan(args.paper_out, args.osrl_out, args.sg_out, args.range_out)
+        stages = plan(args.paper_out, args.osrl_out, args.sg_out, args.range_out, args.recipe_out)
         planned = [(job, steps) for job, steps in jobs_to_run(stages, set_aside=not args.dry_run)
                    if job[2] not in attempted]
         jobs = [job for job, _ in planned]
         if args.dry_run:
-            missing = sorted({spec.task for spec, _, _ in jobs
-                              if not collect.find_dataset(spec.task, build=False).exists()})
+            missing = sorted({build_of(command) for _, command, _ in jobs if not data_of(command).exists()})
             total = sum(steps for _, steps in planned)
             left = sum(max(steps - updates_done(job[2]), 0) for job, steps in planned)
             summary = (f"{len(jobs)} runs to run, {left:,} of their {total:,} updates left (a started run's from its "

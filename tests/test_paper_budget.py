@@ -2,6 +2,7 @@
 tiny queue end to end on sweep.py's Ray pool."""
 import importlib.util
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -74,7 +75,7 @@ def test_the_default_rule_is_decided_once_both_rules_have_all_ten_tasks(tmp_path
     for task in queue.PAPER_TASKS[:-1]:
         finish_pair(tmp_path, task, (0.60, 0.2), (0.56, 0.1))  # both safe; discounted 0.04 below
     assert queue.default_rule(tmp_path) is None
-    stages = queue.plan(tmp_path, tmp_path / "osrl")
+    stages = [stage for stage in queue.plan(tmp_path, tmp_path / "osrl") if stage.data != "dsrl-recipe"]
     assert [stage.methods for stage in stages[-2:]] == [["CARL-discounted"], ["BC-Safe"]]  # no decision yet
     assert sorted(stages[-2].tasks) == sorted(set(queue.BULLET) - {"AntRun"}) and stages[-1].data == "dsrl"
     assert stages[-2].tasks[-2:] == ["DroneRun", "AntCircle"]  # carried on: the longest run left starts first
@@ -302,7 +303,7 @@ def test_after_the_decision_come_safety_gymnasium_and_the_files_cut_to_dsrls_ran
     for run_dir, seconds in [(quick, 600.0), (slow, 1500.0)]:
         finish(run_dir, 15_000)
         (run_dir / "progress.csv").write_text(f"step,time_s\n15000,{seconds}\n")
-    stages = queue.plan(tmp_path, tmp_path / "osrl", sg, cut)
+    stages = [stage for stage in queue.plan(tmp_path, tmp_path / "osrl", sg, cut) if stage.data != "dsrl-recipe"]
     assert queue.Stage("cpu", sg, ["PointCircle1"], ["CARL-discounted"], [20, 30]) in stages  # under 15 min
     cut_tasks = ["CarRun", "BallCircle", "DroneCircle"]
     longest_left_first = ["DroneCircle", "CarRun", "BallCircle"]
@@ -323,3 +324,76 @@ def test_a_cut_to_dsrls_range_is_made_once_from_the_tasks_file(monkeypatch):
     full = collect.find_dataset("CarRun", build=False)
     assert made == [["--task", "CarRun", "--reward-range", "dsrl", "--source", str(full), "--out",
                      str(queue.dataset_of("CarRun", "dsrl"))]] and ran == [["/bin/echo", "run"]]
+
+
+def recipe_file(task, best):
+    """A built file of DSRL's recipe where the queue looks, with a summary whose best episode within κ is `best`."""
+    path = queue.dataset_of(task, "dsrl-recipe")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_dataset(path)
+    summary = {"safe_frontier": {"best": best, "episodes_within": 0 if best is None else 10}}
+    path.with_name(path.name + ".summary.json").write_text(json.dumps(summary))
+    return path
+
+
+def test_files_by_dsrls_recipe_are_built_a_pair_of_tasks_at_a_time_before_their_runs(tmp_path):
+    stages = queue.dsrl_recipe_stages(tmp_path)
+    assert all(stage.data == "dsrl-recipe" and stage.preset == "paper" for stage in stages)
+    first = [(stage.tasks, stage.methods, stage.seeds) for stage in stages[:4]]
+    assert first == [(["CarRun"], ["BC-Safe"], [10]), (["BallRun"], ["BC-Safe"], [10]),
+                     (["CarRun"], ["CARL-discounted"], [10]), (["BallRun"], ["CARL-discounted"], [10])]
+    assert {task for stage in stages for task in stage.tasks} == set(queue.BULLET)
+    jobs = queue.jobs_to_run(stages)
+    assert len(jobs) == 32 and queue.build_of(jobs[0][0][1]) == "CarRun:dsrl-recipe"
+    assert "--dataset" in jobs[0][0][1] and str(queue.dataset_of("CarRun", "dsrl-recipe")) in jobs[0][0][1]
+    assert queue.dataset_of("CarRun", "dsrl-recipe").name == "SafetyCarRun-v0.dsrl-recipe.hdf5"
+
+
+def test_a_dsrl_recipe_build_resumes_and_its_runs_wait_for_dsrls_frontier(monkeypatch, capsys):
+    built, ran = [], []
+    partial = collect.partial_dir(queue.dataset_of("CarRun", "dsrl-recipe"))
+    partial.mkdir(parents=True)
+    (partial / "dsrl_recipe.pt").write_bytes(b"a checkpoint")
+    monkeypatch.setattr(collect, "main", lambda argv: (built.append((argv, partial.exists())),
+                                                        recipe_file("CarRun", 0.97)))
+    monkeypatch.setattr(queue.os, "execv", lambda program, command: ran.append(command))
+    queue.build_then_run("CarRun:dsrl-recipe", ["/bin/echo", "run"])
+    assert built == [(["--task", "CarRun", "--recipe", "dsrl", "--epochs", "200", "--no-progress"], True)]
+    assert ran == [["/bin/echo", "run"]]  # 0.97 is within 0.05 of DSRL's 0.99
+    recipe_file("BallRun", 0.20)  # DSRL's BallRun: 0.32
+    with pytest.raises(SystemExit) as stop:
+        queue.build_then_run("BallRun:dsrl-recipe", ["/bin/echo", "run"])
+    assert stop.value.code == 1 and ran == [["/bin/echo", "run"]] and len(built) == 1
+    assert "scores 0.2, more than 0.05 below DSRL's 0.32" in capsys.readouterr().err
+    recipe_file("BallCircle", None)
+    assert "scores None" in queue.frontier_shortfall("BallCircle", queue.dataset_of("BallCircle", "dsrl-recipe"))
+
+
+def test_dsrl_recipe_builds_are_carried_finished_or_stopped(tmp_path):
+    carry = tmp_path / "carry"
+    done = recipe_file("CarRun", 0.97)
+    stopped = collect.partial_dir(queue.dataset_of("BallRun", "dsrl-recipe"))
+    stopped.mkdir(parents=True)
+    (stopped / "dsrl_recipe.pt").write_bytes(b"epoch 10")
+    (stopped / "frontier.csv").write_text("epoch,env_steps\n10,100000\n")
+    queue.carry_away_builds(carry)
+    assert (carry / "builds" / done.name).read_bytes() == done.read_bytes()
+    assert (carry / "builds" / (done.name + ".summary.json")).is_file()
+    assert (collect.partial_dir(carry / "builds" / stopped.name.removesuffix(".partial")) / "dsrl_recipe.pt").is_file()
+    done.unlink()  # a new machine: nothing here
+    shutil.rmtree(stopped)
+    queue.bring_back_builds(carry)
+    assert done.read_bytes() == (carry / "builds" / done.name).read_bytes()
+    assert (stopped / "dsrl_recipe.pt").read_bytes() == b"epoch 10"
+    (stopped / "frontier.csv").write_text("epoch,env_steps\n20,200000\n")  # further here than in the carry
+    queue.bring_back_builds(carry)
+    assert "20,200000" in (stopped / "frontier.csv").read_text()
+
+
+def test_no_ppo_build_is_started_for_runs_on_dsrl_recipe_files(tmp_path, monkeypatch):
+    built = []
+    monkeypatch.setattr(collect, "main", lambda argv: built.append(argv))
+    jobs = [job for job, _ in queue.jobs_to_run([queue.Stage("paper", tmp_path, ["CarRun"], ["BC-Safe"], [10, 20],
+                                                             data="dsrl-recipe")])]
+    queue.build_shared_dataset_first(jobs, 2)
+    assert built == []
