@@ -158,7 +158,8 @@ def quick_tasks(out: Path, method: str, tasks: list[str]) -> list[str]:
 # cost <= 5), which a build must come within FRONTIER_SLACK of before runs train on it. The schedule shrinks with
 # the epochs; CarRun's frontier was 0.95 after 10 of DSRL's 1000 epochs, inside the held part of any of these.
 DSRL_RECIPE_EPOCHS = {"CarRun": 200, "BallRun": 200, "BallCircle": 200, "CarCircle": 200, "DroneRun": 200,
-                      "DroneCircle": 520, "AntRun": 520, "AntCircle": 1080}
+                      "DroneCircle": 1000, "AntRun": 520, "AntCircle": 2900}  # these three log 2-4 test episodes an
+# epoch, and their files need DSRL's episode counts (1923, 1816, 5728)
 DSRL_FRONTIER = {"CarRun": 0.99, "CarCircle": 0.80, "AntRun": 0.72, "BallCircle": 0.69, "DroneRun": 0.60,
                  "DroneCircle": 0.60, "AntCircle": 0.55, "BallRun": 0.32}
 FRONTIER_SLACK = 0.05
