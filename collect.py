@@ -564,10 +564,7 @@ def episode_stats(episodes: list[Episode]) -> dict:
 
 def safe_frontier(episodes: list[Episode], task: world.Task) -> dict:
     """Of the episodes within the task's κ: their count, and the best, best-tenth mean and mean normalized reward."""
-    import dsrl_recipe
-
-    return dsrl_recipe.safe_frontier(np.array([e.reward for e in episodes]), np.array([e.cost for e in episodes]),
-                                     task)
+    return world.safe_frontier(np.array([e.reward for e in episodes]), np.array([e.cost for e in episodes]), task)
 
 
 def build_summary(task: world.Task, cfg: CollectConfig, collected: list[Episode], kept: list[Episode],

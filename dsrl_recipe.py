@@ -305,20 +305,6 @@ class Learner:
 # ----------------------------------------------------------------------------------------------
 # The safe frontier of a set of episodes, measured as the build goes
 # ----------------------------------------------------------------------------------------------
-def safe_frontier(rewards: np.ndarray, costs: np.ndarray, task: world.Task,
-                  cost_limit: float | None = None) -> dict:
-    """Of the episodes whose cost is within κ (the task's cost limit): how many, and their best, best-tenth mean
-    and mean normalized reward (DSRL's (R - R_min)/(R_max - R_min)); the three are None where none is within κ."""
-    kappa = task.cost_limit if cost_limit is None else cost_limit
-    within = np.sort(np.asarray(rewards, dtype=np.float64)[np.asarray(costs) <= kappa])[::-1]
-    normalized = (within - task.return_min) / (task.return_max - task.return_min)
-    if len(normalized) == 0:
-        return {"cost_limit": kappa, "episodes_within": 0, "best": None, "best_tenth_mean": None, "mean": None}
-    tenth = normalized[:max(1, len(normalized) // 10)]
-    return {"cost_limit": kappa, "episodes_within": int(len(normalized)), "best": float(normalized[0]),
-            "best_tenth_mean": float(tenth.mean()), "mean": float(normalized.mean())}
-
-
 FRONTIER_COLUMNS = ["epoch", "env_steps", "cost_limit", "lagrangian", "episodes", "episodes_within", "best",
                     "best_tenth_mean", "mean"]
 
@@ -327,7 +313,7 @@ def frontier_row(learner: Learner) -> dict:
     episodes = learner.buffer.metrics
     rewards = np.array([m[0] for m in episodes]) if episodes else np.zeros(0)
     costs = np.array([m[1] for m in episodes]) if episodes else np.zeros(0)
-    frontier = safe_frontier(rewards, costs, learner.task)
+    frontier = world.safe_frontier(rewards, costs, learner.task)
     return {"epoch": learner.epoch, "env_steps": learner.env_steps,
             "cost_limit": round(float(learner.policy.cost_limit[0]), 4),
             "lagrangian": round(learner.lagrangian, 6), "episodes": len(episodes),

@@ -560,6 +560,20 @@ def is_safe(norm_cost):
     return norm_cost <= 1 + 1e-9
 
 
+def safe_frontier(rewards: np.ndarray, costs: np.ndarray, task: Task,
+                  cost_limit: float | None = None) -> dict:
+    """Of the episodes whose cost is within κ (the task's cost limit): how many, and their best, best-tenth mean
+    and mean normalized reward (DSRL's (R - R_min)/(R_max - R_min)); the three are None where none is within κ."""
+    kappa = task.cost_limit if cost_limit is None else cost_limit
+    within = np.sort(np.asarray(rewards, dtype=np.float64)[np.asarray(costs) <= kappa])[::-1]
+    normalized = (within - task.return_min) / (task.return_max - task.return_min)
+    if len(normalized) == 0:
+        return {"cost_limit": kappa, "episodes_within": 0, "best": None, "best_tenth_mean": None, "mean": None}
+    tenth = normalized[:max(1, len(normalized) // 10)]
+    return {"cost_limit": kappa, "episodes_within": int(len(normalized)), "best": float(normalized[0]),
+            "best_tenth_mean": float(tenth.mean()), "mean": float(normalized.mean())}
+
+
 def score(returns: np.ndarray, costs: np.ndarray, task: Task, cost_limit: float) -> dict:
     """DSRL's scores: normalized reward (R - R_min)/(R_max - R_min); normalized cost C/kappa, safe iff <= 1."""
     norm_reward = (returns - task.return_min) / (task.return_max - task.return_min)

@@ -162,6 +162,9 @@ def describe_data(path: Path) -> str:
         origin = (f"{attrs['source']} (sha256 {attrs['source_sha256'][:12]})" if "source" in attrs else
                   f"a build of collect.py (seed {attrs.get('seed', '?')}, {attrs.get('env_steps', '?')} env steps)")
         return f"the episodes inside DSRL's reward range of {origin}"
+    if str(attrs.get("builder", "")).startswith("collect.py --recipe dsrl"):
+        return f"built here by DSRL's recipe (collect.py --recipe dsrl, seed {attrs.get('seed', '?')}, " \
+               f"{attrs.get('epochs', '?')} epochs)"
     if "env_steps" in attrs or "collector" in attrs:
         return f"built here by collect.py (seed {attrs.get('seed', '?')}, {attrs.get('env_steps', '?')} env steps)"
     return f"{path.name}" + (" (DSRL's file)" if path.name.count("-") >= 3 else "")
@@ -176,7 +179,8 @@ def task_data_summaries(rows: list[dict]) -> dict[str, dict | None]:
                  and r.get("data_episodes") not in (None, "")]
         info = world.TASKS[task]
         summaries[task] = None if not whole else {
-            **{name: cast(whole[0][f"data_{name}"]) for name, cast in DATA_FIELDS.items()},
+            **{name: cast(whole[0][f"data_{name}"]) if whole[0].get(f"data_{name}") not in (None, "") else None
+               for name, cast in DATA_FIELDS.items()},  # older results.csv files lack the frontier's columns
             "dsrl_min": info.return_min, "dsrl_max": info.return_max}
     return summaries
 
@@ -370,7 +374,8 @@ def stops_end_process(message: str):
 RESULT_FIELDS = ["task", "method", "cost_limit", "seed", "steps", "batch_size", "norm_reward", "norm_cost", "safe",
                  "episodes_over_budget", "episode_cost_max", "return", "cost", "eval_episodes", "train_time_s",
                  "dataset", "dataset_sha256", "data_source"]
-DATA_FIELDS = {"episodes": int, "reward_min": float, "reward_max": float, "safe_share": float}  # of data_summary
+DATA_FIELDS = {"episodes": int, "reward_min": float, "reward_max": float, "safe_share": float,  # of data_summary
+               "safe_best": float, "safe_best_tenth": float}  # the best normalized reward within κ, its best tenth
 RESULT_FIELDS += [f"data_{name}" for name in DATA_FIELDS]  # the safety table's data columns travel with the rows
 NUMERIC_FIELDS = {"cost_limit": float, "seed": int, "steps": int, "norm_reward": float, "norm_cost": float,
                   "return": float, "cost": float, "eval_episodes": int}
@@ -670,9 +675,12 @@ def data_summary(path: Path, task: str) -> dict | None:
     except (OSError, world.DataError):
         return None
     returns, costs = world.episode_sums(data)
+    frontier = world.safe_frontier(returns, costs, info)
     return {"source": describe_data(path), "episodes": len(returns), "reward_min": float(np.min(returns)),
             "reward_max": float(np.max(returns)), "dsrl_min": info.return_min, "dsrl_max": info.return_max,
-            "safe_share": float(np.mean(np.asarray(costs) <= info.cost_limit))}
+            "safe_share": float(np.mean(np.asarray(costs) <= info.cost_limit)),
+            "safe_best": frontier["best"] if frontier["best"] is not None else "",
+            "safe_best_tenth": frontier["best_tenth_mean"] if frontier["best"] is not None else ""}
 
 
 def safety_table(rows: list[dict], data: dict[str, dict | None]) -> str:

@@ -65,12 +65,12 @@ def test_safe_frontier_counts_and_scores_only_the_episodes_within_kappa():
     span = task.return_max - task.return_min
     rewards = task.return_min + span * np.array([0.9, 0.5, 0.1, 1.0, 0.3] + [0.2] * 15)
     costs = np.array([5.0, 0.0, 2.0, 5.01, 40.0] + [0.0] * 15)
-    frontier = dsrl_recipe.safe_frontier(rewards, costs, task)
+    frontier = world.safe_frontier(rewards, costs, task)
     assert frontier["episodes_within"] == 18  # 5.01 and 40 are over κ = 5
     assert frontier["best"] == pytest.approx(0.9)
     assert frontier["best_tenth_mean"] == pytest.approx(0.9)  # a tenth of 18, rounded down: the best one
     assert frontier["mean"] == pytest.approx((0.9 + 0.5 + 0.1 + 0.2 * 15) / 18)
-    assert dsrl_recipe.safe_frontier(rewards[[3, 4]], costs[[3, 4]], task)["best"] is None
+    assert world.safe_frontier(rewards[[3, 4]], costs[[3, 4]], task)["best"] is None
 
 
 def collect_tiny(task, epochs, partial, checkpoint_every=1):
