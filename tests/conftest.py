@@ -36,6 +36,46 @@ def repository_files() -> set[Path]:
     return found
 
 
+# CI sets CARL_TEST_NO_SKIPS=1 (.ci/run): there a skip fails, so that an optional dependency that is missing or does
+# not import (OSRL, Safety-Gymnasium, oapackage) fails the run instead of passing it quietly. These skips stay skips
+# there too, being about the machine, not the install: the CUDA tests on a machine without a GPU (and the one test of
+# a machine without CUDA on one with it), the test that needs Linux's /proc, and the one for a machine without wandb.
+NO_SKIPS = "CARL_TEST_NO_SKIPS"
+MACHINE_SKIPS = ("needs a CUDA device", "a machine without CUDA", "reads child processes from /proc",
+                 "wandb is installed")
+
+
+def skip_reason(report) -> str:
+    longrepr = report.longrepr
+    return longrepr[2] if isinstance(longrepr, tuple) else str(longrepr)
+
+
+def skip_fails(report) -> bool:
+    """Whether this report is a skip that CARL_TEST_NO_SKIPS turns into a failure."""
+    if not (report.skipped and os.environ.get(NO_SKIPS) == "1") or hasattr(report, "wasxfail"):
+        return False
+    return not any(reason in skip_reason(report) for reason in MACHINE_SKIPS)
+
+
+def as_failure(report) -> None:
+    reason = skip_reason(report).removeprefix("Skipped: ")
+    report.outcome, report.longrepr = "failed", f"skipped, and {NO_SKIPS}=1 fails a skip: {reason}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    report = (yield).get_result()
+    if skip_fails(report):
+        as_failure(report)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    report = (yield).get_result()
+    if skip_fails(report):  # a module that skips as a whole
+        as_failure(report)
+
+
 def pytest_sessionstart(session):
     session.config.repository_before = repository_files()
 

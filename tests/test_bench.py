@@ -41,13 +41,17 @@ def test_method_speed_has_a_row_per_method_with_its_run_lengths():
     table = bench.method_speed(methods, seconds=0.05, batches=[16], threads=[1], devices=["cpu"])
     rows = [line.split("|")[1:-1] for line in table.splitlines()[2:]]
     assert [row[0].strip() for row in rows] == methods
+    missing = {row[0].strip(): row[1].strip() for row in rows if bench.method_missing(row[0].strip())}
     for row in rows:
-        if "OSRL" in row[1]:  # the OSRL methods' row says so where OSRL does not import
+        if row[0].strip() in missing:  # the OSRL methods' row says so where OSRL does not import
+            assert "OSRL" in row[1] and row[4:7] == [" "] * 3
             continue
         rate, minutes, hours = (float(x) for x in row[4:7])
         assert rate > 0
         assert minutes == pytest.approx(15_000 / rate / 60, rel=0.05)  # rate is shown to 0.1
         assert hours == pytest.approx(200_000 / rate / 3600, rel=0.05)
+    if missing:  # the rows above were checked; the OSRL methods' speed was not measured (CI fails this skip)
+        pytest.skip(f"OSRL does not import, so CPQ's and CDT's rows were not measured: {next(iter(missing.values()))}")
 
 
 def test_synthetic_data_has_episodes_within_and_over_kappa():
