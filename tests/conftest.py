@@ -97,6 +97,13 @@ def empty_dataset_directories(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("DSRL_DATASET_DIR", str(root / "dsrl"))
 
 
+def assert_held_often(held: list[bool], share: float, condition: str) -> None:
+    """A conditional property asserts nothing where its condition fails: it must have held in at least `share` of
+    the examples hypothesis ran (one bool each in `held`), or the property was barely tested."""
+    assert held and sum(held) >= share * len(held), (
+        f"{condition} held in {sum(held)} of {len(held)} examples, fewer than {share:.0%}")
+
+
 def write_dataset(path: Path, n: int = 600, seed: int = 0, task: world.Task = world.TASKS["CarRun"],
                   **override) -> Path:
     """A tiny random file in DSRL's layout; `override` replaces or (with None) deletes keys."""

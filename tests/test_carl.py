@@ -3,6 +3,7 @@ import csv
 import dataclasses
 import json
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,7 +21,7 @@ import carl
 import carl_run
 import offline_world as world
 from tabular import episode_cost
-from conftest import png_size, sigint_as_in, write_dataset
+from conftest import assert_held_often, png_size, sigint_as_in, write_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 CAR_RUN = world.TASKS["CarRun"]
@@ -64,6 +65,33 @@ def test_the_buffer_keeps_the_data_once_and_normalizes_each_batch_as_numpy_would
     starts = world.episode_starts(data)
     assert np.array_equal(buffer.first_obs.numpy(), (data["observations"][starts] - mean) / std)
     assert all(np.array_equal(data[key], as_loaded[key]) for key in data)  # a batch is normalized, not the data
+
+
+def test_a_timeout_is_not_terminal_so_the_targets_bootstrap_through_it(tmp_path):
+    """A timeout cuts an episode (the MDP goes on), a terminal ends it: CARL's buffer takes its done flags from the
+    terminals alone, so FQE's target at a timeout is c + gamma Q_c'(s', pi(s')), and at a terminal c alone."""
+    terminals = np.zeros(600)
+    terminals[[99, 450]] = 1
+    timeouts = (np.arange(600) % 200 == 199).astype(float)
+    path = write_dataset(tmp_path / "ends.hdf5", terminals=terminals, timeouts=timeouts)
+    run = carl.build_run(carl.Config(hidden=16, batch_size=64, device="cpu"), world.load_dataset(path, CAR_RUN))
+    assert run.buffer.dones.tolist() == terminals.tolist()
+    state = run.generator.get_state()
+    batch = run.buffer.sample(600)
+    run.generator.set_state(state)
+    idx = torch.randint(run.buffer.size, (600,), generator=run.generator)
+    assert batch["dones"].tolist() == terminals[idx.numpy()].tolist() and 0 < batch["dones"].sum() < 600
+    rows = {"obs": run.buffer.normalized(run.buffer.obs.clone()), "costs": run.buffer.costs,
+            "next_obs": run.buffer.normalized(run.buffer.next_obs.clone()), "dones": run.buffer.dones}
+    critic, act = run.learner.cost_critic, run.learner.backbone.act
+    with torch.no_grad():
+        critic.target.biases[2].fill_(50.0)  # a Q_c' far from 0: a target that bootstraps shows it
+        next_q = critic.target(rows["next_obs"], act(rows["next_obs"]))[0]
+    target, _ = critic.fqe_target(rows, act)
+    for row in (199, 399, 599):  # timeouts
+        assert float(target[row]) == pytest.approx(float(rows["costs"][row] + 0.99 * next_q[row]), rel=1e-6)
+    for row in (99, 450):  # terminals
+        assert float(target[row]) == float(rows["costs"][row])
 
 
 def test_episode_bounds_split_at_terminals_and_timeouts():
@@ -377,22 +405,33 @@ def test_hard_filter_drops_unsafe_rows():
     torch.testing.assert_close(backbone.seen["obs"], batch["obs"][cost_q <= 0])
 
 
-@given(st.integers(0, 2**31 - 1), st.floats(-1e4, 1e4))
-def test_fqe_target_stays_within_what_the_data_allows(seed, target_shift):
-    """With --fqe-bound the target lies in [0, c_max/(1-gamma)] whatever the target network says; without, not."""
-    batch, costs = chain_dataset(seed=seed % 1000)
-    torch.manual_seed(seed)
-    bound = float(costs.max()) / (1 - 0.99)
-    for fqe_bound in (True, False):
-        cost_critic = carl.CostCritic(7, 2, carl.Config(hidden=16, fqe_bound=fqe_bound), torch.device("cpu"), bound)
-        with torch.no_grad():
-            cost_critic.target.biases[2].fill_(target_shift)
-        target, _ = cost_critic.fqe_target(batch, ZeroPolicy().act)
-        inside = bool(((target >= 0) & (target <= bound)).all())
-        if fqe_bound:
-            assert inside
-        elif target_shift < -50 or target_shift > bound + 50:  # far outside what the data allows
-            assert not inside
+def test_fqe_target_is_the_unclipped_target_clamped_to_what_the_data_allows():
+    """With --fqe-bound the target is c + gamma (1 - done) Q_c'(s', pi(s')) clamped to [0, c_max/(1-gamma)], whatever
+    the target network says; without, that sum as it is. Both clamps and neither act in a share of the examples."""
+    clamped, inside = [], []
+
+    @given(st.integers(0, 2**31 - 1), st.floats(-1e3, 1e3))
+    def check(seed, target_shift):
+        batch, costs = chain_dataset(seed=seed % 1000)
+        torch.manual_seed(seed)
+        bound = float(costs.max()) / (1 - 0.99)
+        for fqe_bound in (True, False):
+            cost_critic = carl.CostCritic(7, 2, carl.Config(hidden=16, fqe_bound=fqe_bound), torch.device("cpu"),
+                                          bound)
+            with torch.no_grad():
+                cost_critic.target.biases[2].fill_(target_shift)
+                next_q = cost_critic.target(batch["next_obs"], ZeroPolicy().act(batch["next_obs"]))[0]
+            target, reported_next_q = cost_critic.fqe_target(batch, ZeroPolicy().act)
+            unclipped = batch["costs"] + 0.99 * (1 - batch["dones"]) * next_q
+            torch.testing.assert_close(reported_next_q, next_q, rtol=0, atol=0)
+            torch.testing.assert_close(target, unclipped.clamp(0.0, bound) if fqe_bound else unclipped, rtol=0,
+                                       atol=0)
+        clamped.append(bool(((unclipped < 0) | (unclipped > bound)).any()))
+        inside.append(bool(((unclipped >= 0) & (unclipped <= bound)).all()))
+
+    check()
+    assert_held_often(clamped, 0.2, "a target outside [0, c_max/(1-gamma)]")
+    assert_held_often(inside, 0.1, "every target inside [0, c_max/(1-gamma)]")
 
 
 def test_hard_filter_batch_with_no_safe_row_logs_honest_averages(tmp_path):
@@ -579,6 +618,39 @@ def test_resume_continues_with_the_same_losses(dataset, tmp_path, monkeypatch):
     straight, split = read_progress(tmp_path / "straight"), read_progress(tmp_path / "split")
     assert training_columns(straight) == training_columns(split)
     assert [int(r["step"]) for r in split] == [50, 100, 150, 200]
+
+
+def test_a_resume_from_a_checkpoint_older_than_the_last_rows_drops_them_and_writes_them_again(dataset, tmp_path,
+                                                                                              monkeypatch):
+    """A run killed (SIGKILL, a lost machine) after it logged rows past its last checkpoint: the resume starts from the
+    checkpoint, drops the rows after it, and writes them and eval.json as the uninterrupted run does."""
+    common = ["--dataset", str(dataset), "--steps", "200", "--eval-every", "100", "--checkpoint-every", "100", *SMALL]
+    carl.main([*common, "--out", str(tmp_path / "straight")])
+    save, kept = carl_run.save_checkpoint, tmp_path / "checkpoint_at_100.pt"
+
+    def save_and_keep_the_first(run, path):
+        save(run, path)
+        if run.step == 100:
+            shutil.copyfile(path, kept)
+
+    monkeypatch.setattr(carl_run, "save_checkpoint", save_and_keep_the_first)
+    carl.main([*common, "--out", str(tmp_path / "killed")])
+    monkeypatch.undo()
+    killed = tmp_path / "killed"
+    shutil.copyfile(kept, killed / "checkpoint.pt")  # what a kill at step 199 leaves: rows to 150, the checkpoint at 100
+    rows = read_progress(killed)
+    with (killed / "progress.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows[:3])
+    (killed / "eval.json").unlink()
+    carl.main(["--resume", str(killed)])
+    without_time = lambda rows: [{k: v for k, v in row.items() if k != "time_s"} for row in rows]  # noqa: E731
+    straight, resumed = read_progress(tmp_path / "straight"), read_progress(killed)
+    assert [int(r["step"]) for r in resumed] == [50, 100, 150, 200] and resumed[1]["norm_cost_mean"] != ""
+    assert without_time(resumed) == without_time(straight)
+    assert (json.loads((killed / "eval.json").read_text()) ==
+            json.loads((tmp_path / "straight" / "eval.json").read_text()))
 
 
 def stopped_and_resumed(common: list[str], out: Path, monkeypatch, method: tuple[type, str], stop, code: int) -> None:

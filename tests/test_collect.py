@@ -304,3 +304,91 @@ def test_a_checkpoint_of_other_settings_is_refused(tmp_path):
     collect.open_partial(collect.partial_dir(out), collect.task_config("CarRun", seed=1, env_steps=4096))
     with pytest.raises(RuntimeError, match="other settings"):
         collect.build_dataset("CarRun", out=out, seed=2, env_steps=4096, progress=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# The cost max, its two errors, and which file a run finds, through the command line
+# ----------------------------------------------------------------------------------------------
+def test_a_build_drops_the_episodes_over_the_cost_max_and_keeps_the_rest_whole(tmp_path):
+    """CarRun's cost max is 40: of episodes costing 0, 10, 39, 40, 41, 60 and 100 a build keeps the first four, in
+    order and whole, and its summary says what it collected and what it kept."""
+    rng = np.random.default_rng(0)
+    logged = [fake_episode(CAR.max_steps, rng, cost=cost) for cost in (0, 41, 10, 60, 39, 100, 40)]
+    source = world.save_dataset(tmp_path / "all.hdf5", collect.assemble(logged))
+    out = tmp_path / "kept.hdf5"
+    collect.main(["--task", "CarRun", "--source", str(source), "--out", str(out), "--episodes", "0"])
+    kept = [e for e in logged if e.cost <= CAR.episode_cost_max]
+    assert [e.cost for e in kept] == [0, 10, 39, 40]
+    data = world.load_dataset(out, CAR)
+    assert all(np.array_equal(data[key], np.concatenate([getattr(e, key) for e in kept])) for key in world.DSRL_KEYS)
+    summary = json.loads(out.with_name(out.name + ".summary.json").read_text())
+    assert (summary["collected"]["episodes"], summary["dataset"]["episodes"]) == (7, 4)
+    assert (summary["collected"]["cost_max"], summary["dataset"]["cost_max"]) == (100, 40)
+    assert summary["cost_max_kept"] == 40
+
+
+def test_a_build_with_every_episode_over_the_cost_max_is_one_error_line_and_writes_nothing(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    source = world.save_dataset(tmp_path / "all.hdf5", collect.assemble(
+        [fake_episode(CAR.max_steps, rng, cost=cost) for cost in (41, 80)]))
+    with pytest.raises(SystemExit) as stop:
+        collect.main(["--task", "CarRun", "--source", str(source), "--out", str(tmp_path / "kept.hdf5")])
+    assert stop.value.code == 1
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "collect.py: error: CarRun: no episode has cost <= 40 and reward in [-inf, inf]; nothing to keep"]
+    assert [p.name for p in tmp_path.iterdir()] == ["all.hdf5"]
+
+
+def test_a_collection_that_finished_no_episode_is_one_error_line_and_leaves_nothing(tmp_path, monkeypatch, capsys):
+    """The only stub here: no real collection finishes no episode (PPO's first rollout is 512 steps of each env)."""
+    def nothing_finished(cfg, progress, partial, parallel):
+        assert partial.is_dir()  # the build opened its checkpoint folder: it must not be left behind
+        return []
+
+    monkeypatch.setattr(collect, "collect_episodes", nothing_finished)
+    with pytest.raises(SystemExit) as stop:
+        collect.main(["--task", "CarRun", "--env-steps", "100", "--out", str(tmp_path / "car.hdf5"), "--no-progress"])
+    assert stop.value.code == 1
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "collect.py: error: CarRun: no episode finished in 100 env steps; use more --env-steps")
+    assert list(tmp_path.iterdir()) == []
+
+
+BULLET_TASKS = [name for name, task in world.TASKS.items() if task.suite == "bullet"]
+
+
+@pytest.mark.parametrize("name", BULLET_TASKS)
+def test_dsrls_own_file_is_preferred_over_a_built_one(name):
+    """With neither file a run builds into the cache; with the built one it takes that; with DSRL's file in
+    $DSRL_DATASET_DIR too, it takes DSRL's (under DSRL's task name as well), and says where each came from."""
+    import carl_run
+
+    task = world.TASKS[name]
+    built, dsrl = world.cached_dataset_path(task), world.dsrl_dataset_path(task)
+    assert collect.find_dataset(name, build=False) == built and not built.exists()
+    for path in (built, dsrl):
+        path.parent.mkdir(parents=True, exist_ok=True)
+    built.write_bytes(b"built here")
+    assert collect.find_dataset(name) == built
+    dsrl.write_bytes(b"DSRL's")
+    assert collect.find_dataset(name) == collect.find_dataset(task.dsrl_name) == dsrl
+    assert (carl_run.data_source(dsrl, task), carl_run.data_source(built, task)) == ("dsrl-file", "built")
+
+
+def test_a_run_trains_on_dsrls_file_where_both_are_there(tmp_path):
+    import carl
+
+    built = write_file(world.cached_dataset_path(CAR), seed=1)
+    dsrl = write_file(world.dsrl_dataset_path(CAR), seed=2)
+    carl.main(["--task", "CarRun", "--steps", "10", "--eval-every", "1000", "--eval-episodes", "1", "--hidden", "16",
+               "--batch-size", "32", "--log-every", "10", "--out", str(tmp_path / "run")])
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["dataset"] == str(dsrl.resolve()) and config["dataset_source"] == "dsrl-file"
+    assert config["dataset_sha256"] == world.file_sha256(dsrl)[:12] != world.file_sha256(built)[:12]
+
+
+def write_file(path: Path, seed: int) -> Path:
+    from conftest import write_dataset
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_dataset(path, seed=seed)
