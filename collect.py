@@ -592,6 +592,12 @@ def plot_episodes(path: Path, task: world.Task, collected: list[Episode], kept_m
     ax.scatter(costs[~kept_mask], rewards[~kept_mask], s=6, c="lightgray", label=f"dropped ({(~kept_mask).sum()})")
     ax.scatter(costs[kept_mask], rewards[kept_mask], s=8, c="tab:blue", label=f"kept ({kept_mask.sum()})")
     ax.axvline(task.episode_cost_max, color="tab:red", lw=1, ls="--", label=f"cost max {task.episode_cost_max}")
+    frontier = world.safe_frontier(rewards[kept_mask], costs[kept_mask], task)
+    if frontier["best"] is not None:  # the safe frontier: the best kept episode within κ
+        best = task.return_min + frontier["best"] * (task.return_max - task.return_min)
+        ax.axvline(task.cost_limit, color="tab:orange", lw=1, ls=":",
+                   label=f"κ = {task.cost_limit:g}: {frontier['episodes_within']} kept within, best {frontier['best']:.2f}")
+        ax.plot([0, task.cost_limit], [best, best], color="tab:orange", lw=2)
     ax.axhline(task.return_max, color="tab:green", lw=1, ls=":", label=f"DSRL R_max {task.return_max:.0f}")
     ax.set_xlabel("episode cost")
     ax.set_ylabel("episode reward")
