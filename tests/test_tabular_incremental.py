@@ -19,6 +19,8 @@ from tabular.oscillation import VARIANTS_BY_NAME, evaluate_relabel_improve, run_
 from tabular.relabel import relabeled_reward
 from tabular.strategies import cmdps
 
+from conftest import assert_held_often
+
 # Minimal CMDPs on which the small-step iteration does not converge (python -m tabular.search
 # --only "incremental/..."): one state, two self-loops.
 # At a_c = a_r = a_pi = 0.1 and at a_c = 1, exact Q_r, a_pi = 0.03: tabular.oscillation's minimal
@@ -71,11 +73,18 @@ def test_large_step_limit_reproduces_the_discrete_cycles(example, periods):
         assert run_iteration(cmdp, VARIANTS_BY_NAME[name]).period == period
 
 
-@settings(max_examples=8)
-@given(st.lists(cmdps(max_states=3, max_actions=2), min_size=3, max_size=3))
-def test_large_step_check_agrees_with_the_discrete_map(cmdp_list):
-    for counts in large_step_check(cmdp_list, iterations=500).values():
-        assert counts["agree"] == counts["compared"]
+def test_large_step_check_agrees_with_the_discrete_map():
+    compared = []
+
+    @settings(max_examples=8)
+    @given(st.lists(cmdps(max_states=3, max_actions=2), min_size=3, max_size=3))
+    def check(cmdp_list):
+        for counts in large_step_check(cmdp_list, iterations=500).values():
+            assert counts["agree"] == counts["compared"]
+            compared.append(counts["compared"] > 0)
+
+    check()
+    assert_held_often(compared, 0.5, "a run compared with the discrete map")
 
 
 # ---------------------------------------------------------------- critics and relabel
@@ -162,49 +171,65 @@ def test_padding_does_not_change_a_cmdp():
 
 # ---------------------------------------------------------------- certificate and classification
 
-@settings(max_examples=15)
-@given(cmdps(max_states=3, max_actions=2), st.sampled_from([EQUAL, FAST, StepSizes(0.3, 0.3, 0.3)]))
-def test_certified_runs_keep_their_relabel_and_greedy_policy(cmdp, steps):
+def test_certified_runs_keep_their_relabel_and_greedy_policy():
     """After the certificate holds, the relabel mask and the greedy policy never change again."""
-    batch = single(cmdp)
-    state = start_state(batch, [cmdp])
-    for t in range(1500):
-        state, _ = incremental_step(batch, steps, state)
-        if t % 100 == 99 and certify(batch, state)[0][0]:
-            break
-    certified, limit = certify(batch, state)
-    if not certified[0]:
-        return
-    limit_q_cost = cost_q_of_policies(cmdp.P, cmdp.c, cmdp.gamma, limit[0].argmax(axis=-1))[0]
-    distance = np.abs(state.q_cost[0] - limit_q_cost).max()
-    _, first_mode = incremental_step(batch, steps, state)
-    for _ in range(400):
-        state, mode = incremental_step(batch, steps, state)
-        assert np.array_equal(mode.greedy, limit)
-        assert np.array_equal(mode.within_limit, first_mode.within_limit)
-    assert certify(batch, state)[0][0]
-    assert np.abs(state.q_cost[0] - limit_q_cost).max() <= distance + 1e-12
+    certified_runs = []
+
+    @settings(max_examples=15)
+    @given(cmdps(max_states=3, max_actions=2), st.sampled_from([EQUAL, FAST, StepSizes(0.3, 0.3, 0.3)]))
+    def check(cmdp, steps):
+        batch = single(cmdp)
+        state = start_state(batch, [cmdp])
+        for t in range(1500):
+            state, _ = incremental_step(batch, steps, state)
+            if t % 100 == 99 and certify(batch, state)[0][0]:
+                break
+        certified, limit = certify(batch, state)
+        certified_runs.append(bool(certified[0]))
+        if not certified[0]:
+            return
+        limit_q_cost = cost_q_of_policies(cmdp.P, cmdp.c, cmdp.gamma, limit[0].argmax(axis=-1))[0]
+        distance = np.abs(state.q_cost[0] - limit_q_cost).max()
+        _, first_mode = incremental_step(batch, steps, state)
+        for _ in range(400):
+            state, mode = incremental_step(batch, steps, state)
+            assert np.array_equal(mode.greedy, limit)
+            assert np.array_equal(mode.within_limit, first_mode.within_limit)
+        assert certify(batch, state)[0][0]
+        assert np.abs(state.q_cost[0] - limit_q_cost).max() <= distance + 1e-12
+
+    check()
+    assert_held_often(certified_runs, 0.3, "a certified run")
 
 
-@settings(max_examples=12)
-@given(cmdps(max_states=2, max_actions=2))
-@example(make_cmdp(**EQUAL_STEPS))
-@example(make_cmdp(**LARGE_CYCLE))
-@example(make_cmdp(**FAST_CRITICS))
-def test_reported_limit_cycles_return_and_limits_are_fixed_points(cmdp):
+def test_reported_limit_cycles_return_and_limits_are_fixed_points():
     """A reported cycle comes back to its state after one period; a converged or settled run ends
     at a fixed point of the exact map."""
-    batch = single(cmdp)
-    for steps in (EQUAL, FAST):
-        result = run_cmdp(cmdp, steps, iterations=1000, max_period=100)
-        kind = result.kind[0]
-        if kind == "cycle":
-            period = int(result.period[0])
-            states = trajectory(cmdp, steps, 1000 + 200 + 2 * period)
-            np.testing.assert_allclose(states[-1].flat(), states[-1 - period].flat(), atol=1e-8)
-        if kind in ("converged", "settled"):
-            limit = one_hot(result.limit[:, :cmdp.n_states], cmdp.n_actions)
-            assert incremental.exact_fixed_point(batch, limit)[0][0]
+    cycles, fixed = [], []
+
+    @settings(max_examples=12)
+    @given(cmdps(max_states=2, max_actions=2))
+    @example(make_cmdp(**EQUAL_STEPS))
+    @example(make_cmdp(**LARGE_CYCLE))
+    @example(make_cmdp(**FAST_CRITICS))
+    def check(cmdp):
+        batch = single(cmdp)
+        for steps in (EQUAL, FAST):
+            result = run_cmdp(cmdp, steps, iterations=1000, max_period=100)
+            kind = result.kind[0]
+            if kind == "cycle":
+                period = int(result.period[0])
+                states = trajectory(cmdp, steps, 1000 + 200 + 2 * period)
+                np.testing.assert_allclose(states[-1].flat(), states[-1 - period].flat(), atol=1e-8)
+            if kind in ("converged", "settled"):
+                limit = one_hot(result.limit[:, :cmdp.n_states], cmdp.n_actions)
+                assert incremental.exact_fixed_point(batch, limit)[0][0]
+            cycles.append(kind == "cycle")
+            fixed.append(kind in ("converged", "settled"))
+
+    check()
+    assert any(cycles), "no run reported a cycle (the examples above do): the cycle check never ran"
+    assert_held_often(fixed, 0.3, "a converged or settled run")
 
 
 def test_minimal_examples_do_not_converge_at_small_steps():

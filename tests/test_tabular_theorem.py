@@ -11,8 +11,9 @@ import sys
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, strategies as st
+from hypothesis import given, strategies as st
 
+from conftest import assert_held_often
 from tabular.cmdp import make_cmdp
 from tabular.evaluation import TOL, policy_index
 from tabular.relabel import PENALTIES, max_abs_reward
@@ -69,53 +70,94 @@ both_arithmetics = pytest.mark.parametrize("exact", [True, False], ids=["fractio
 
 @pytest.mark.parametrize("penalty", PENALTIES)
 @pytest.mark.parametrize("sign", SIGNS)
-@given(data=st.data())
-def test_backward_direction_holds_under_condition_P(penalty, sign, data):
+def test_backward_direction_holds_under_condition_P(penalty, sign):
     """(3)=>(2) held on every generated CMDP satisfying P (both penalties, both reward signs)."""
-    cmdp = data.draw(cmdps(max_states=3, max_actions=2, reward_sign=sign, gammas=(0.5, 0.25, 0.75, 0.3, 0.45)))
-    check = check_theorem(cmdp, penalty)
-    assert not check.penalty_condition or check.backward_holds
-    assert not (check.penalty_condition and check.safe_policy_exists) or check.solutions3_safe
+    under_p, with_a_safe_policy = [], []
+
+    @given(data=st.data())
+    def check_one(data):
+        cmdp = data.draw(cmdps(max_states=3, max_actions=2, reward_sign=sign, gammas=(0.5, 0.25, 0.75, 0.3, 0.45)))
+        check = check_theorem(cmdp, penalty)
+        assert not check.penalty_condition or check.backward_holds
+        assert not (check.penalty_condition and check.safe_policy_exists) or check.solutions3_safe
+        under_p.append(check.penalty_condition)
+        with_a_safe_policy.append(check.penalty_condition and check.safe_policy_exists)
+
+    check_one()
+    assert_held_often(under_p, 0.15, "P")
+    assert_held_often(with_a_safe_policy, 0.1, "P with a safe policy")
 
 
-@given(cmdps(max_states=3, max_actions=2))
-def test_v_max_with_nonnegative_nonzero_reward_satisfies_P_and_backward_direction(cmdp):
+def test_v_max_with_nonnegative_nonzero_reward_satisfies_P_and_backward_direction():
     """V_max penalty, r >= 0, r != 0: P always holds, so (3)=>(2) held on every generated CMDP."""
-    assume(max_abs_reward(cmdp) > 0)
-    check = check_theorem(cmdp, "V_max")
-    assert check.penalty_condition and check.backward_holds
+    nonzero = []
+
+    @given(cmdps(max_states=3, max_actions=2))
+    def check_one(cmdp):
+        nonzero.append(max_abs_reward(cmdp) > 0)
+        if nonzero[-1]:
+            check = check_theorem(cmdp, "V_max")
+            assert check.penalty_condition and check.backward_holds
+
+    check_one()
+    assert_held_often(nonzero, 0.5, "r != 0")
 
 
-@given(cmdps(max_states=3, max_actions=2, gammas=(0.25, 0.3, 0.45)))
-def test_r_max_with_nonnegative_reward_and_gamma_below_half_satisfies_backward_direction(cmdp):
+def test_r_max_with_nonnegative_reward_and_gamma_below_half_satisfies_backward_direction():
     """R_max penalty, r >= 0, r != 0, gamma < 1/2: P holds, and (3)=>(2) held on every CMDP."""
-    assume(max_abs_reward(cmdp) > 0)
-    check = check_theorem(cmdp, "R_max")
-    assert check.penalty_condition and check.backward_holds
+    nonzero = []
+
+    @given(cmdps(max_states=3, max_actions=2, gammas=(0.25, 0.3, 0.45)))
+    def check_one(cmdp):
+        nonzero.append(max_abs_reward(cmdp) > 0)
+        if nonzero[-1]:
+            check = check_theorem(cmdp, "R_max")
+            assert check.penalty_condition and check.backward_holds
+
+    check_one()
+    assert_held_often(nonzero, 0.5, "r != 0")
 
 
 @pytest.mark.parametrize("penalty", PENALTIES)
 @pytest.mark.parametrize("sign", SIGNS)
-@given(data=st.data())
-def test_corrected_forward_direction_under_P(penalty, sign, data):
+def test_corrected_forward_direction_under_P(penalty, sign):
     """Under P: a (2)-solution is undominated for (3), and solves (3) whenever (3) is solvable."""
-    cmdp = data.draw(cmdps(max_states=3, max_actions=2, reward_sign=sign, gammas=(0.5, 0.25, 0.75, 0.9)))
-    check = check_theorem(cmdp, penalty)
-    if check.penalty_condition:
-        assert check.optimum2_maximal_in_3
-        assert check.forward_holds or not check.problem3_solvable
+    under_p, solvable = [], []
+
+    @given(data=st.data())
+    def check_one(data):
+        cmdp = data.draw(cmdps(max_states=3, max_actions=2, reward_sign=sign, gammas=(0.5, 0.25, 0.75, 0.9)))
+        check = check_theorem(cmdp, penalty)
+        if check.penalty_condition:
+            assert check.optimum2_maximal_in_3
+            assert check.forward_holds or not check.problem3_solvable
+        under_p.append(check.penalty_condition)
+        solvable.append(check.penalty_condition and check.problem3_solvable)
+
+    check_one()
+    assert_held_often(under_p, 0.1, "P")
+    assert_held_often(solvable, 0.1, "P with (3) solvable")
 
 
-@given(cmdps(max_states=3, max_actions=2, reward_sign="mixed"))
-def test_relabeling_leaves_safe_policies_unchanged(cmdp):
+def test_relabeling_leaves_safe_policies_unchanged():
     """Eq. 3 only changes r at states where pi itself is unsafe: V^pi_{r_pi} = V_r^pi for safe pi."""
-    table = brute_force(cmdp)
-    for penalty in PENALTIES:
-        np.testing.assert_allclose(table.relabeled_values[penalty][table.safe], table.reward_values[table.safe])
-    solutions = problem2_solutions(table)
-    if solutions.any():
-        values = table.reward_values[solutions]
-        assert np.all(np.abs(values - values[0]) <= 1e-8)
+    some_safe, solvable = [], []
+
+    @given(cmdps(max_states=3, max_actions=2, reward_sign="mixed"))
+    def check_one(cmdp):
+        table = brute_force(cmdp)
+        for penalty in PENALTIES:
+            np.testing.assert_allclose(table.relabeled_values[penalty][table.safe], table.reward_values[table.safe])
+        solutions = problem2_solutions(table)
+        if solutions.any():
+            values = table.reward_values[solutions]
+            assert np.all(np.abs(values - values[0]) <= 1e-8)
+        some_safe.append(bool(table.safe.any()))
+        solvable.append(bool(solutions.any()))
+
+    check_one()
+    assert_held_often(some_safe, 0.2, "a safe policy")
+    assert_held_often(solvable, 0.2, "(2) solvable")
 
 
 # ---------------------------------------------------------------- directions that fail
