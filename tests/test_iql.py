@@ -231,17 +231,30 @@ def test_same_seed_same_numbers_other_seed_differs(dataset, tmp_path):
     assert a == b and a != c
 
 
-def test_plain_iql_and_carl_options_run(dataset, tmp_path, capsys):
-    """--no-cost is IQL alone; --hard-filter, --penalty vmax and M, K other than 1 run on IQL as on TD3-BC."""
+def test_plain_iql_and_carl_options_run(dataset, tmp_path, capsys, monkeypatch):
+    """--no-cost is IQL alone; --hard-filter, --penalty vmax and M, K other than 1 act on IQL as on TD3-BC: the
+    hard filter's relabel at each of the K backbone steps, M FQE steps an iteration, V_max as the penalty."""
     carl.main([*IQL, "--dataset", str(dataset), "--steps", "50", "--eval-every", "1000", "--no-cost", *SMALL,
                "--out", str(tmp_path / "plain")])
     assert "no cost critic (IQL alone)" in capsys.readouterr().err
     row = read_progress(tmp_path / "plain")[-1]
     assert row["cost_loss"] == "" and row["critic_loss"] != "" and row["value_loss"] != ""
+    relabels, relabel = [], carl.HardFilterCARL.relabel
+
+    def counted(self, batch, unsafe):  # the hard filter's relabel, one call per backbone step
+        relabels.append(type(self.backbone).__name__)
+        return relabel(self, batch, unsafe)
+
+    monkeypatch.setattr(carl.HardFilterCARL, "relabel", counted)
     carl.main([*IQL, "--dataset", str(dataset), "--steps", "30", "--eval-every", "1000", "--hard-filter",
                "--penalty", "vmax", "--cost-updates", "2", "--backbone-updates", "3", *SMALL,
                "--out", str(tmp_path / "options")])
     assert json.loads((tmp_path / "options" / "eval.json").read_text())["steps"] == 30
+    assert relabels == ["IQL"] * 30  # --hard-filter on IQL; K = 3 backbone steps in each of 10 iterations
+    state = torch.load(tmp_path / "options" / "checkpoint.pt", weights_only=False)["learner"]
+    assert {float(s["step"]) for s in state["cost_optim"]["state"].values()} == {20.0}  # M = 2 FQE steps, 10 times
+    r_max = float(np.abs(world.load_dataset(dataset, CAR_RUN)["rewards"]).max())
+    assert f"penalty {r_max / (1 - 0.99):.3f}" in capsys.readouterr().err  # --penalty vmax: V_max, not R_max
 
 
 @pytest.mark.parametrize("option", [IQL, ["--hard-filter"], ["--backbone-updates", "2"], ["--expectile", "0.9"]])
