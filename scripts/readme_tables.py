@@ -75,6 +75,25 @@ def reward(cell: str) -> float:
     return float(cell.split()[1])
 
 
+RESULTS_CSV = "docs/results/paper/results.csv"  # the runs behind budget.md's cells
+NAMES = {"CARL": "CARL, Eq. 5 as written", "CARL-discounted": "CARL, per-step budget"}  # the README's method names
+
+
+def unrounded_reward(task: str, method: str, updates: str, cell: str, root: Path = ROOT) -> float:
+    """The mean normalized reward behind a budget.md cell, from results.csv's runs of `method` on `task` at the
+    cell's budget (`updates`, e.g. '200k x 512'), so that two cells that round alike are still ordered; the cell's
+    own rounded reward where results.csv does not hold exactly the cell's seeds."""
+    steps, batch = updates.replace("k", "000").split(" x ")
+    with open(root / RESULTS_CSV, newline="") as file:
+        rewards = [float(row["norm_reward"]) for row in csv.DictReader(file)
+                   if (row["task"], row["method"], row["steps"], row["batch_size"]) == (task, method, steps, batch)]
+    seeds = int(cell.rsplit("(", 1)[1].split()[0]) if "(" in cell else None
+    mean = sum(rewards) / len(rewards) if rewards else None
+    if mean is None or len(rewards) != seeds or f"{mean:.2f}" != f"{reward(cell):.2f}":
+        return reward(cell)
+    return mean
+
+
 def paper_carl(root: Path = ROOT) -> dict[str, str]:
     """The paper's Table 1 CARL cell per task, '✓ reward / cost' (safe iff the normalized cost is <= 1)."""
     with open(root / PAPER_CSV, newline="") as file:
@@ -90,25 +109,31 @@ def readme_table(root: Path = ROOT, carl_here: str | None = None) -> tuple[list[
     candidates = others(carl_here)
     budget = records(table_and_summary((root / BUDGET).read_text())[0])
     paper = paper_carl(root)
-    header = ["task", "updates x batch", "CARL, paper", "CARL, here", "BC-Safe, here", "best other safe, here"]
+    header = ["task", "updates x batch", "CARL, paper", "CARL (default), here", "BC-Safe, here",
+              "best other safe, here"]
     rows = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    safe = {"CARL, paper": [], "CARL, here": [], "BC-Safe, here": [], **{method: [] for method in candidates}}
+    safe = {"CARL, paper": [], "CARL (default), here": [], "BC-Safe, here": [], **{method: [] for method in candidates}}
     for row in budget:
         task = row["task"]
         if task not in paper:
             raise ValueError(f"{PAPER_CSV} has no Table 1 CARL row for {task}")
         ran = {method: row.get(method, "") for method in candidates if row.get(method, "")}
         best = max((method for method, cell in ran.items() if cell.startswith("✓")),
-                   key=lambda method: reward(ran[method]), default=None)
+                   key=lambda method: unrounded_reward(task, method, row["updates x batch"], ran[method], root),
+                   default=None)
+        other = f"{NAMES.get(best, best)} {ran[best]}" if best else "none safe" if ran else "not run"
         line = [task, row["updates x batch"], paper[task], row[carl_here] or "not run", row["BC-Safe"] or "not run",
-                f"{best} {ran[best]}" if best else "none safe"]
+                other]
         rows.append("| " + " | ".join(line) + " |")
-        for name, cell in [("CARL, paper", paper[task]), ("CARL, here", row[carl_here]),
+        for name, cell in [("CARL, paper", paper[task]), ("CARL (default), here", row[carl_here]),
                            ("BC-Safe, here", row["BC-Safe"]), *ran.items()]:
             if cell:
                 safe[name].append(cell.startswith("✓"))
-    summary = "Safe on: " + "; ".join(f"{name} {sum(verdicts)} of {len(verdicts)}"
-                                      for name, verdicts in safe.items() if verdicts) + "."
+    counts = [f"{NAMES.get(name, name)} {sum(verdicts)} of {len(verdicts)}" for name, verdicts in safe.items()
+              if verdicts]
+    shown, others_only = counts[:3], counts[3:]  # the table's columns, then budget.md's (its cells, linked)
+    summary = "Safe on: " + "; ".join(shown) + ("; in budget.md's columns, " + "; ".join(others_only)
+                                                 if others_only else "") + "."
     return rows, summary
 
 

@@ -64,17 +64,19 @@ def test_the_readmes_table_is_the_reports_cell_for_cell():
     for row in readme:
         report = budget[row["task"]]
         assert row["updates x batch"] == report["updates x batch"]
-        assert row["CARL, here"] == (report[carl_here] or "not run")
+        assert row["CARL (default), here"] == (report[carl_here] or "not run")
         assert row["BC-Safe, here"] == (report["BC-Safe"] or "not run")
         assert row["CARL, paper"] == paper[row["task"]]["CARL, paper"]  # the CSV, as the side-by-side report has it
         safe_others = {method: report[method] for method in readme_tables.others(carl_here)
                        if report[method].startswith("✓")}
-        if row["best other safe, here"] == "none safe":
-            assert not safe_others
+        ran = [method for method in readme_tables.others(carl_here) if report[method]]
+        if row["best other safe, here"] in ("none safe", "not run"):
+            assert not safe_others and (row["best other safe, here"] == "not run") == (not ran)
         else:
-            method, cell = row["best other safe, here"].split(" ", 1)
-            assert safe_others[method] == cell
-            assert readme_tables.reward(cell) == max(map(readme_tables.reward, safe_others.values()))
+            name, cell = row["best other safe, here"].split(" ✓", 1)
+            method = {readme_tables.NAMES.get(m, m): m for m in safe_others}[name]
+            assert safe_others[method] == "✓" + cell
+            assert round(readme_tables.reward("✓" + cell), 2) >= max(map(readme_tables.reward, safe_others.values()))
 
 
 def test_the_readmes_carl_is_carl_pys_default_rule_and_its_text_says_which():
@@ -84,15 +86,27 @@ def test_the_readmes_carl_is_carl_pys_default_rule_and_its_text_says_which():
     budget = {row["task"]: row for row in table_of((ROOT / readme_tables.BUDGET).read_text(), "| task |")}
     for row in readme_tables.records(rows):
         report = budget[row["task"]]
-        assert row["CARL, here"] == (report["CARL-discounted"] or "not run")
-        assert "CARL-discounted" not in row["best other safe, here"]
+        assert row["CARL (default), here"] == (report["CARL-discounted"] or "not run")
+        assert "per-step budget" not in row["best other safe, here"]
     assert readme_tables.others("CARL-discounted") == ["CARL", "TD3-BC-Lag"]
-    assert summary.startswith("Safe on: CARL, paper 11 of 12; CARL, here ") and "; CARL " in summary
+    assert summary.startswith("Safe on: CARL, paper 11 of 12; CARL (default), here ")
+    assert "; in budget.md's columns, CARL, Eq. 5 as written " in summary and "; TD3-BC-Lag " in summary
+
+
+def test_the_best_other_safe_is_chosen_on_unrounded_rewards():
+    """CarCircle: TD3-BC-Lag 0.6946 and CARL, Eq. 5 as written 0.6915 both show as 0.69; the higher one is named."""
+    rows, _ = readme_tables.readme_table(carl_here="CARL-discounted")
+    car_circle = next(row for row in readme_tables.records(rows) if row["task"] == "CarCircle")
+    assert car_circle["best other safe, here"].startswith("TD3-BC-Lag ✓ 0.69")
+    assert readme_tables.unrounded_reward("CarCircle", "TD3-BC-Lag", "200k x 512", "✓ 0.69 / 0.92 (1 seed)") > \
+        readme_tables.unrounded_reward("CarCircle", "CARL", "200k x 512", "✓ 0.69 / 0.11 (1 seed)")
+    assert readme_tables.unrounded_reward("CarCircle", "CARL", "200k x 512", "✓ 0.70 / 0.11 (3 seeds)") == 0.70
 
 
 def test_the_readmes_install_and_test_lines_are_the_ones_ci_runs():
     readme = (ROOT / "README.md").read_text()
-    block = readme.split("```bash\n", 1)[1].split("```", 1)[0].replace(" \\\n  ", " ").splitlines()  # continued lines
+    block = [line for line in readme.split("```bash\n", 1)[1].split("```", 1)[0].replace(" \\\n  ", " ").splitlines()
+             if not line.startswith("#")]  # continued lines joined; the commented CPU-only alternative is not CI's
     ci = [line.split("#")[0].strip() for line in (ROOT / ".ci" / "run").read_text().splitlines()
           if line.startswith(("pip ", "python -m pytest"))]
     assert block == [line.replace(" -q ", " ", 1) if line.startswith("pip") else line for line in ci]
