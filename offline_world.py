@@ -703,6 +703,27 @@ class OneLineErrorParser(argparse.ArgumentParser):
     def error(self, message: str) -> None:
         fail(f"{message} (see --help)", self.prog)
 
+    def parse_known_args(self, args=None, namespace=None):
+        argv = sys.argv[1:] if args is None else list(args)
+        if blank := self.blank_option(argv):
+            self.error(f"{blank} was given an empty value: give one, or leave the option out")
+        return super().parse_known_args(argv, namespace)
+
+    def blank_option(self, argv: list[str]) -> str | None:
+        """The first option that takes a value and was given a blank one (`--out ''`, `--out=`), which argparse
+        would take as given and the scripts as not given; None where there is none."""
+        for i, token in enumerate(argv):
+            if token == "--":
+                return None
+            name, equals, value = token.partition("=")
+            action = self._option_string_actions.get(name if token.startswith("--") else token)
+            if action is None or action.nargs == 0:
+                continue
+            given = value if equals else argv[i + 1] if i + 1 < len(argv) else None
+            if given is not None and not given.strip():
+                return name
+        return None
+
 
 def fail(message: str, prog: str | None = None) -> None:
     """One line on stderr, named after the program (default: the running script), and exit status 2."""

@@ -392,3 +392,44 @@ def test_a_stop_ends_a_wait_that_python_handlers_cannot_end(signum, code):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == code
     assert one_line(err) == "interrupted while joining the Ray cluster; no run started"
+
+
+PAPER_BUDGET = Path(__file__).resolve().parents[1] / "scripts" / "paper_budget.py"
+PATH_OPTIONS = [  # every option that takes a path, with the script's own parse_args and arguments it needs besides
+    (carl.parse_args, ["--task", "CarRun"], option) for option in ("--dataset", "--out", "--resume", "--checkpoint",
+                                                                   "--video")
+] + [(collect.parse_args, ["--task", "CarRun"], option) for option in ("--out", "--source")] + [
+    (sweep.parse_args, [], option) for option in ("--out", "--merge", "--short", "--paper-table", "--export")]
+
+
+@pytest.mark.parametrize("parse, needed, option", PATH_OPTIONS,
+                         ids=[f"{parse.__module__}{option}" for parse, _, option in PATH_OPTIONS])
+@pytest.mark.parametrize("blank", ["", "  "])
+def test_a_blank_path_is_refused_not_taken_as_not_given(parse, needed, option, blank, capsys):
+    for argv in ([*needed, option, blank], [*needed, f"{option}={blank}"]):
+        with pytest.raises(SystemExit) as stop:
+            parse(argv)
+        assert stop.value.code == 2
+        assert f"{option} was given an empty value" in one_line(capsys.readouterr().err)
+
+
+def test_the_queues_folders_refuse_a_blank_path_too(capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("paper_budget", PAPER_BUDGET)
+    queue = sys.modules.setdefault("paper_budget", importlib.util.module_from_spec(spec))  # dataclasses look it up
+    spec.loader.exec_module(queue)
+    for option in ("--paper-out", "--osrl-out", "--sg-out", "--range-out", "--recipe-out", "--carry"):
+        with pytest.raises(SystemExit):
+            queue.parse_args([option, ""])
+        assert f"{option} was given an empty value" in one_line(capsys.readouterr().err)
+
+
+def test_a_blank_value_is_refused_for_any_option_but_a_value_that_is_not_blank_is_not(capsys):
+    parser = world.OneLineErrorParser(prog="t")
+    parser.add_argument("--name")
+    parser.add_argument("--flag", action="store_true")
+    assert parser.parse_args(["--name", " x ", "--flag"]).name == " x "
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--flag", "--name", "\t"])
+    assert "--name was given an empty value" in one_line(capsys.readouterr().err)
