@@ -79,7 +79,7 @@ class Config:
     threshold: str = option("discounted", "the rule for what Q_c is compared with: discounted, the per-step "
                                           "budget kappa(1-g^T)/((1-g)T) (OSRL's conversion of an episode budget, "
                                           "which the paper's own CARL rows match on the Velocity tasks; the "
-                                          "default, by the paper-budget comparison of docs/results.md), kappa "
+                                          "default, by the paper-budget comparison of docs/discount_gap.md), kappa "
                                           "(Eq. 5 as the paper writes it), or guaranteed: kappa/(1+(T-1)(1-g)), "
                                           "the largest bound on Q_c that keeps an episode's expected cost within "
                                           "kappa (tabular/episode_cost.py)",

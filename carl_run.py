@@ -298,7 +298,7 @@ def warn_if_cost_critic_diverged(run, row: dict, write: Callable[[str], None]) -
 
 def warn_if_hard_filter_stalled(run, row: dict, write: Callable[[str], None]) -> None:
     """Say once when the hard filter (Table 6) dropped every row since the last log row. The backbone then takes
-    no step, and a policy the cost critic calls unsafe everywhere stays as it is: a fixed point (docs/results.md)."""
+    no step, and a policy the cost critic calls unsafe everywhere stays as it is: a fixed point (docs/ablations.md)."""
     if not run.cfg.hard_filter or "stalled" in run.warnings_shown or row.get("relabeled", 0.0) < 1.0:
         return
     run.warnings_shown.add("stalled")

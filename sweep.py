@@ -47,7 +47,7 @@ ROOT = Path(__file__).resolve().parent
 PRESETS = {
     "paper": {"args": ["--batch-size", "512", "--eval-episodes", "20", "--eval-every", "10000"],
               "steps": None, "seeds": [10, 20, 30], "mk": 10_000},
-    # about 3 hours for CarRun with every method on a 2-core machine (docs/results.md, "How the table was made")
+    # about 3 hours for CarRun with every method on a 2-core machine (docs/short_budget.md, "How the table was made")
     "cpu": {"args": ["--batch-size", "256", "--eval-episodes", "10", "--eval-every", "2500", "--log-every", "500",
                      "--checkpoint-every", "2500"], "steps": 15_000, "seeds": [10, 20, 30], "mk": 2500},
     # the paper's budget (200k/300k updates at batch 512, 20 episodes) with the FQE check logged every 1k updates;
@@ -655,7 +655,7 @@ SAFETY_METHODS = ("CARL", "TD3-BC", "BC-Safe", "CPQ", "COptiDICE", "CDT", "TD3-B
                   "CARL-discounted", "CARL-guaranteed")
 
 
-# The paper's Table 1 (and Table 2's CARL-IQL row) as published: docs/results.md says where it was read from
+# The paper's Table 1 (and Table 2's CARL-IQL row) as published: docs/beside_table1.md says where it was read from
 PAPER_TABLE = ROOT / "docs" / "results" / "paper_table1.csv"
 PAPER_METHODS = ("CARL", "BC-Safe", "CPQ", "COptiDICE", "CDT", "CARL-IQL")  # the paper's that this project runs
 
@@ -863,7 +863,7 @@ def episodes_table(rows: list[dict]) -> str:
 
 
 BUDGET_METHODS = ("CARL-discounted", "BC-Safe", "TD3-BC-Lag")  # the budget table's columns after CARL's
-# The default threshold rule, decided before its runs (docs/results.md, "The default rule, decided before the runs"):
+# The default threshold rule, decided before its runs (docs/discount_gap.md, "The default rule"):
 # over these ten paper-budget tasks at seed 10, the per-step discounted budget becomes the default if it is safe on
 # at least as many as Eq. 5 as written, and its mean normalized reward where both are safe is at most 0.05 below.
 RULE_TASKS = ("CarRun", "DroneRun", "BallRun", "BallCircle", "CarCircle", "DroneCircle", "AntRun", "AntCircle",

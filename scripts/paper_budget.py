@@ -11,7 +11,7 @@
      other Bullet tasks, the quick builds first, then the longest run left (DroneRun, 300k); BC-Safe on CarRun,
      BallCircle and DroneCircle's files cut to DSRL's reward range (bench_runs/paper_dsrl_range; `collect.py
      --reward-range dsrl --source`, written beside the task's file), which needs no rule; once both rules have all
-     10 paper-budget tasks, the default rule (docs/results.md, "The default rule, decided before the runs") at
+     10 paper-budget tasks, the default rule (docs/discount_gap.md, "The default rule, decided before the runs") at
      seeds 20 and 30 where its seed 10 is close (a normalized cost of 0.5-2, or any of its last five evaluations
      over 1); then the default rule on the eight Safety-Gymnasium navigation tasks at the cpu preset
      (bench_runs/cpu_sg; seeds 20 and 30 where seed 10 took under 15 minutes) and at the paper's 400k on CarCircle1
