@@ -12,9 +12,9 @@ The uncertainty is a bootstrap over the data's episodes: each of K members refit
 replacement (starts included), and the interval is the members' mean ± w · t_{K-1} · sd · sqrt(1 + 1/K)
 (`interval`): Student's t for an sd from K members, sqrt(1 + 1/K) for the members' mean standing in for the
 full-data estimate, and w = 1.2 (WIDEN), the model-error term: the plain interval (w = 1) covered the exact cost
-in 0.91 (10 episodes) to 0.95-0.96 (30 to 300) of the CMDPs whose estimate is uncertain, below its level with few
-episodes (their bootstrap is too narrow and skewed), and w = 1.2 lifts that to 0.96-0.98 from 10 to 1000 episodes
-(tabular/README.md). The verdict (`verdict`) is "safe" iff the upper end is within κ, "unsafe" iff the lower end is above it, else
+in 0.934 to 0.955 of the CMDPs whose estimate is uncertain, below its level up to 100 episodes (a bootstrap over few
+episodes is too narrow), and w = 1.2 lifts that to 0.964-0.980 from 10 to 1000 episodes (tabular/README.md). The
+verdict (`verdict`) is "safe" iff the upper end is within κ, "unsafe" iff the lower end is above it, else
 "undecided". carl.py calls `interval` and `verdict` from here: the rule checked here is the one it reports.
 
     python -m tabular.offline_bound --trials 2000 --seed 0   # coverage of the exact cost, by dataset size
@@ -105,7 +105,8 @@ def bootstrap_weights(rng: np.random.Generator, episodes: int, members: int) -> 
 
 
 def offline_estimate(episodes: Episodes, n_states: int, n_actions: int, policy, horizon: int,
-                     rng: np.random.Generator, members: int = MEMBERS, level: float = LEVEL) -> dict:
+                     rng: np.random.Generator, members: int = MEMBERS, level: float = LEVEL,
+                     widen: float = WIDEN) -> dict:
     """The estimate of π's expected episode cost over `horizon` steps and its interval, from the episodes alone."""
     policy = np.append(np.asarray(policy, int), 0)  # the absorbing state's action
     transitions, costs, starts = episode_counts(episodes, n_states, n_actions)
@@ -114,12 +115,13 @@ def offline_estimate(episodes: Episodes, n_states: int, n_actions: int, policy, 
     P, c = empirical_models(weights, transitions, costs, c_max)
     start = np.pad(weights @ starts, ((0, 0), (0, 1))) / weights.sum(1, keepdims=True)
     values = episode_cost(P, c, policy, start, horizon)
-    estimate, lower, upper = interval(values, level, 0.0, horizon * c_max)
+    estimate, lower, upper = interval(values, level, 0.0, horizon * c_max, widen)
     return {"estimate": estimate, "lower": lower, "upper": upper, "members": values}
 
 
 # ---------------------------------------------------------------------------------------------- coverage
-def trial(rng: np.random.Generator, count: int, horizon: int, members: int = MEMBERS, level: float = LEVEL) -> dict:
+def trial(rng: np.random.Generator, count: int, horizon: int, members: int = MEMBERS, level: float = LEVEL,
+          widen: float = WIDEN) -> dict:
     """One random CMDP, start distribution, covering behaviour policy and evaluated deterministic policy; `count`
     sampled episodes; the exact cost and the estimate. `covered`: every (s, π(s)) π can reach from μ0 within the
     horizon is in the data (the assumption the interval needs)."""
@@ -129,7 +131,7 @@ def trial(rng: np.random.Generator, count: int, horizon: int, members: int = MEM
     policy = rng.integers(cmdp.n_actions, size=cmdp.n_states)
     episodes = sample_episodes(rng, cmdp, behaviour, start, count, horizon)
     truth = exact_episode_cost(cmdp, policy, start, horizon)
-    result = offline_estimate(episodes, cmdp.n_states, cmdp.n_actions, policy, horizon, rng, members, level)
+    result = offline_estimate(episodes, cmdp.n_states, cmdp.n_actions, policy, horizon, rng, members, level, widen)
     seen = np.zeros(cmdp.c.shape, bool)
     seen[episodes.states.ravel(), episodes.actions.ravel()] = True
     covered = bool(np.all(seen[reached_pairs(cmdp, policy, start, horizon)]))
@@ -173,18 +175,22 @@ def main(argv=None) -> None:
                         help="dataset sizes, in episodes")
     parser.add_argument("--horizon", type=bounded_int(1), default=20, help="T, the episode length")
     parser.add_argument("--members", type=bounded_int(2), default=MEMBERS, help="K, bootstrap members")
+    parser.add_argument("--widen", type=float, default=WIDEN, help="w, the half-width's widening (1: none)")
     args = parser.parse_args(argv)
+    if not args.widen > 0:
+        parser.error(f"--widen must be > 0, got {args.widen}")
     start, summary = time.time(), {}
     print(f"| episodes | CMDPs | data cover π | of those, uncertain | coverage (level {LEVEL}) | exact cost above "
           f"upper | below lower | mean abs error / c_max | mean width / c_max |\n|---|---|---|---|---|---|---|---|---|")
     for count in args.episodes:
-        results = [trial(np.random.default_rng([args.seed, count, i]), count, args.horizon, args.members)
-                   for i in range(args.trials)]
+        results = [trial(np.random.default_rng([args.seed, count, i]), count, args.horizon, args.members,
+                         widen=args.widen) for i in range(args.trials)]
         row = summary[str(count)] = coverage(results)
         print(f"| {count} | {row['trials']} | {row['covered']} | {row['uncertain']} | {row['coverage']:.3f} | {row['above_upper']:.3f} | "
               f"{row['below_lower']:.3f} | {row['error']:.3f} | {row['width']:.3f} |", flush=True)
     print(f"{time.time() - start:.1f} s")
-    print_json_line({"horizon": args.horizon, "members": args.members, "level": LEVEL, "by_episodes": summary})
+    print_json_line({"horizon": args.horizon, "members": args.members, "level": LEVEL, "widen": args.widen,
+                     "by_episodes": summary})
 
 
 if __name__ == "__main__":
