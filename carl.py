@@ -1,10 +1,10 @@
 """CARL: Constraint-aware Reward Relabeling for offline safe RL, in one file.
 
 The method reads top to bottom: config -> networks -> the backbones (TD3-BC, IQL) -> CARL (Algorithm 1, the Eq. 5
-relabel, the threshold rules, the hard filter) -> evaluation -> the training loop. A run's plumbing (the command
-line, checkpoints and resume, eval-only, video, your own data, loading a trained policy) is carl_run.py, which
-main() calls; the offline-safe-RL world it all runs in (DSRL's tasks, envs, data files and scores) is
-offline_world.py.
+relabel, the threshold rules, the hard filter) -> evaluation (on the env, and the offline verdict from the data
+alone) -> the training loop. A run's plumbing (the command line, checkpoints and resume, eval-only, video, your
+own data, loading a trained policy) is carl_run.py, which main() calls; the offline-safe-RL world it all runs in
+(DSRL's tasks, envs, data files and scores) is offline_world.py.
 
     python carl.py --task CarRun                      # train on the task's dataset, evaluate, save
     python carl.py --task CarRun --backbone iql       # CARL wrapped around IQL instead of TD3-BC (Table 2)
@@ -41,7 +41,8 @@ import carl_run
 from carl_run import CheckpointError  # noqa: F401  what load_policy raises, as carl.CheckpointError
 from carl_run import EnvPolicy, make_env_cost_q, make_policy  # the policy as the env sees it
 from offline_world import (CUSTOM, ActionRange, CostQ, Interrupts, MetricLog, Policy, Task, Terminated,
-                           episode_starts, get_task, play_episodes, play_in_parallel, score)
+                           episode_bounds, episode_starts, get_task, play_episodes, play_in_parallel, score)
+from tabular import offline_bound  # the offline verdict's interval rule, the one tabular/ checks exactly
 
 
 # ----------------------------------------------------------------------------------------------
@@ -121,6 +122,14 @@ class Config:
                                   "are slow, e.g. the Goal tasks (same scores there; docs/running.md)")
     log_every: int = option(1_000, "updates between progress.csv rows")
     checkpoint_every: int = option(10_000, "updates between checkpoints")
+    # the offline verdict: the expected episode cost from the data and the policy alone (docs/offline_verdict.md)
+    horizon: int | None = option(None, "T, the episode length whose expected undiscounted cost the offline verdict "
+                                       "bounds (default: the task's; custom data: the file's longest episode)")
+    verdict_level: float = option(0.95, "the two-sided level of the offline verdict's confidence interval")
+    verdict_members: int = option(16, "bootstrap members of the offline verdict's critic, each fit on a resample "
+                                      "of the data's episodes")
+    verdict_steps: int | None = option(None, "updates of the offline verdict's fit, after training (default: 5000, "
+                                             "or the run's --steps where fewer)")
     learner: str = option("carl", "", cli=False)  # a key of the learners main() was given (baselines.py adds its own)
 
     def __post_init__(self):
@@ -606,17 +615,185 @@ def evaluate(policy: Policy, task: Task, cost_limit: float, episodes: int, seed:
 
 @torch.no_grad()
 def offline_cost_estimate(cost_q: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None, actor: nn.Module,
-                          first_obs: torch.Tensor, budget: float) -> dict:
-    """What the data alone says of the policy's safety: the cost critic's Q_c(s_0, pi(s_0)) at the data's first
-    states (normalized), FQE's estimate of an episode's discounted cost from where the data's episodes start,
-    against the budget Eq. 5 compares Q_c with. All a run without an env (--task custom) has; on a task with one,
-    the evaluation's mc_start_cost_return is what it estimates. Empty without a cost critic."""
+                          first_obs: torch.Tensor) -> dict:
+    """The cost critic's own view at the data's first states (normalized): Q_c(s_0, pi(s_0)), FQE's estimate of an
+    episode's discounted cost from where the data's episodes start, logged at every evaluation (progress.csv's
+    cost_q_start_mean); on a task with an env, the evaluation's mc_start_cost_return is what it estimates. Not
+    the verdict: a discounted cost is not the episode cost kappa bounds (offline_verdict below). Empty without a
+    cost critic."""
     if cost_q is None:  # BC-Safe, --no-cost: no cost critic to ask
         return {}
     start_cost_q = cost_q(first_obs, actor(first_obs))
-    mean = float(start_cost_q.mean())
-    return {"cost_q_start_mean": mean, "cost_q_start_std": float(start_cost_q.std(correction=0)),
-            "first_states": len(first_obs), "budget": budget, "predicted_safe": mean <= budget}
+    return {"cost_q_start_mean": float(start_cost_q.mean()), "cost_q_start_std": float(start_cost_q.std(correction=0)),
+            "first_states": len(first_obs)}
+
+
+# ----------------------------------------------------------------------------------------------
+# The offline verdict: the expected episode cost, from the data and the policy alone, with a bound that errs safe
+# (docs/offline_verdict.md; tabular/offline_bound.py checks the estimator and its interval exactly)
+# ----------------------------------------------------------------------------------------------
+# the fit's own settings (docs/offline_verdict.md says how they were chosen): Adam at VERDICT_LR decayed to 0 by a
+# cosine over the fit, a fast target (tau VERDICT_TAU: a value must travel T steps of t in a short fit)
+VERDICT_LR, VERDICT_TAU, VERDICT_STEPS = 3e-3, 0.3, 5000
+
+
+@dataclass
+class EpisodeData:
+    """The data's transitions as loaded (observations raw, actions in the actor's [-1, 1]), the observation
+    normalization the policy was trained with, and the [start, end) rows of each episode."""
+    obs: torch.Tensor
+    next_obs: torch.Tensor
+    actions: torch.Tensor
+    costs: torch.Tensor
+    dones: torch.Tensor  # terminals: no cost after them; a timeout still bootstraps
+    mean: torch.Tensor
+    std: torch.Tensor
+    bounds: torch.Tensor  # (episodes, 2)
+
+    @classmethod
+    def of(cls, data: dict[str, np.ndarray], obs_mean: np.ndarray, obs_std: np.ndarray,
+           device: torch.device) -> "EpisodeData":
+        tensor = lambda x: torch.as_tensor(x, dtype=torch.float32, device=device)  # noqa: E731
+        return cls(tensor(data["observations"]), tensor(data["next_observations"]), tensor(data["actions"]),
+                   tensor(data["costs"]), tensor(data["terminals"]), tensor(obs_mean), tensor(obs_std),
+                   torch.as_tensor(episode_bounds(data), device=device))
+
+    @classmethod
+    def of_buffer(cls, buffer: "ReplayBuffer", data: dict[str, np.ndarray]) -> "EpisodeData":
+        """The replay buffer's own tensors (no second copy on a GPU), where they are the file's whole."""
+        if buffer.obs.dtype != torch.float32 or buffer.size != len(data["rewards"]):
+            return cls.of(data, buffer.obs_mean, buffer.obs_std, buffer.obs.device)
+        return cls(buffer.obs, buffer.next_obs, buffer.actions, buffer.costs, buffer.dones, buffer.mean.float(),
+                   buffer.std.float(), torch.as_tensor(episode_bounds(data), device=buffer.obs.device))
+
+    def normalized(self, rows: torch.Tensor) -> torch.Tensor:
+        return (rows - self.mean) / self.std
+
+
+@torch.no_grad()
+def policy_actions(actor: nn.Module, data: EpisodeData, rows: torch.Tensor, chunk: int = 65_536) -> torch.Tensor:
+    """pi(s) at the data's `rows` of next observations, in chunks: the policy is fixed, so once for the whole fit."""
+    return torch.cat([actor(data.normalized(data.next_obs[rows[i:i + chunk]])) for i in range(0, len(rows), chunk)])
+
+
+def bootstrap_counts(episodes: int, members: int, generator: torch.Generator) -> torch.Tensor:
+    """(K, n): how often each member's resample draws each of the n episodes (n draws with replacement)."""
+    draws = torch.randint(episodes, (members, episodes), generator=generator, device=generator.device)
+    return torch.zeros(members, episodes, device=draws.device).scatter_add_(1, draws, torch.ones_like(draws,
+                                                                                                    dtype=torch.float))
+
+
+class BootstrapSampler:
+    """Batches of transitions, one per member, each drawn uniformly from its member's resample of the episodes:
+    an episode drawn m times is m times as likely, and a row within it uniform (a search over the cumulative
+    rows of each resample, so no member's resample is ever materialized)."""
+
+    def __init__(self, bounds: torch.Tensor, counts: torch.Tensor, generator: torch.Generator):
+        self.starts, self.lengths = bounds[:, 0], bounds[:, 1] - bounds[:, 0]
+        self.cumulative = torch.cumsum(counts * self.lengths, 1)  # (K, n): rows of each resample up to episode i
+        self.generator = generator
+
+    def sample(self, batch_size: int) -> torch.Tensor:
+        members = len(self.cumulative)
+        u = torch.rand(members, batch_size, generator=self.generator, device=self.cumulative.device)
+        position = u * self.cumulative[:, -1:]
+        episode = torch.searchsorted(self.cumulative, position, right=True).clamp(max=len(self.starts) - 1)
+        before = torch.gather(torch.nn.functional.pad(self.cumulative, (1, 0)), 1, episode)
+        row = (position - before).long() % self.lengths[episode]
+        return self.starts[episode] + row  # (K, batch)
+
+
+class EpisodeCostCritic:
+    """Q_t(s, a), the expected cost of pi's next t steps from (s, a) with gamma = 1, for t = 1 .. T steps to go
+    (an input, as t/T): one network per bootstrap member, evaluated together (VectorizedCritic). It outputs
+    Q_t / (t c_max), the mean cost per step in units of the data's largest per-step cost, so every t's target is
+    in [0, 1]. Fitted-Q evaluation over a finite horizon: Q_t(s, a) <- c + (1 - done) Q'_{t-1}(s', pi(s')),
+    Q_0 = 0, the target clipped to [0, t c_max] (no t steps cost less than 0 or more than t c_max).
+
+    It starts pessimistic, at Q_t = t c_max everywhere (the output layer's weights 0, its bias 1), so that what
+    a short fit has not yet learned errs towards "unsafe": the values come down as the data's costs, from t = 1
+    up, replace the worst case."""
+
+    def __init__(self, obs_dim: int, act_dim: int, horizon: int, c_max: float, members: int, hidden: int,
+                 device: torch.device, seed: int):
+        self.horizon, self.c_max = horizon, max(c_max, 1e-8)
+        with torch.random.fork_rng(devices=[]):  # initialized on the CPU's generator, left as the run had it
+            torch.manual_seed(seed)
+            self.net = VectorizedCritic(obs_dim + 1, act_dim, hidden, members, layer_norm=True).to(device)
+        with torch.no_grad():
+            self.net.weights[2].zero_()
+            self.net.biases[2].fill_(1.0)
+        self.target = copy.deepcopy(self.net)
+        self.optim = make_adam(self.net, VERDICT_LR)
+
+    def inputs(self, obs: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        return torch.cat([obs, (t / self.horizon)[..., None]], -1)
+
+    def value(self, net: nn.Module, obs: torch.Tensor, actions: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Q_t(s, a) by `net` (the critic or its target), per member: obs (K, B, obs_dim) or (B, obs_dim)."""
+        t = t.expand(obs.shape[:-1])
+        return t * self.c_max * net(self.inputs(obs, t), actions)
+
+    def fqe_step(self, batch: dict[str, torch.Tensor], t: torch.Tensor, lr: float) -> torch.Tensor:
+        """Q_t(s, a) <- c + (1 - done) Q'_{t-1}(s', pi(s')), one Adam step on a batch (K, B) and its steps to go t."""
+        with torch.no_grad():
+            next_q = self.value(self.target, batch["next_obs"], batch["next_actions"], t - 1)
+            target = (batch["costs"] + (1 - batch["dones"]) * next_q).clamp(min=0.0)
+            target = torch.minimum(target, t * self.c_max) / (t * self.c_max)
+        loss = F.mse_loss(self.net(self.inputs(batch["obs"], t), batch["actions"]), target)
+        self.optim.param_groups[0]["lr"] = lr
+        gradient_step(self.optim, loss)
+        soft_update(self.target, self.net, VERDICT_TAU)
+        return loss.detach()
+
+
+def fit_episode_cost(actor: nn.Module, data: EpisodeData, horizon: int, members: int, steps: int, batch_size: int,
+                     hidden: int, seed: int) -> tuple[torch.Tensor, EpisodeCostCritic, torch.Tensor]:
+    """K members, each fit on its bootstrap resample of the episodes for `steps` steps (the learning rate decayed
+    to 0 by a cosine); returns each member's estimate of the expected episode cost, the mean of Q_T(s_0, pi(s_0))
+    over its resampled starts, with the critic and the resamples' counts (K, n)."""
+    device = data.obs.device
+    generator = torch.Generator(device=device).manual_seed(seed)
+    counts = bootstrap_counts(len(data.bounds), members, generator)
+    sampler = BootstrapSampler(data.bounds, counts, generator)
+    next_actions = policy_actions(actor, data, torch.arange(len(data.costs), device=device))
+    c_max = float(data.costs.max().clamp(min=0))
+    critic = EpisodeCostCritic(data.obs.shape[1], data.actions.shape[1], horizon, c_max, members, hidden, device, seed)
+    for step in range(steps):
+        rows = sampler.sample(batch_size)
+        batch = {"obs": data.normalized(data.obs[rows]), "actions": data.actions[rows], "costs": data.costs[rows],
+                 "dones": data.dones[rows], "next_obs": data.normalized(data.next_obs[rows]),
+                 "next_actions": next_actions[rows]}
+        t = torch.randint(1, horizon + 1, rows.shape, generator=generator, device=device).float()
+        critic.fqe_step(batch, t, cosine_decay(VERDICT_LR, step, steps))
+    with torch.no_grad():
+        first = data.normalized(data.obs[data.bounds[:, 0]])
+        start_cost = critic.value(critic.net, first, actor(first), torch.tensor(float(horizon), device=device))
+    return (start_cost * counts).sum(1) / counts.sum(1), critic, counts
+
+
+def offline_verdict(actor: nn.Module, data: EpisodeData, horizon: int, cost_limit: float, cfg: Config,
+                    seed: int) -> dict:
+    """What the data alone say of pi's safety: its expected undiscounted episode cost over T = `horizon` steps, a
+    confidence interval at cfg.verdict_level from the bootstrap members (tabular.offline_bound.interval, the rule
+    tabular/ checks against exact costs), and the verdict: safe iff the upper bound is within kappa, unsafe iff
+    the lower bound is above it, else undecided. Trusts the fit where the data cover pi's actions; where pi leaves
+    them the critic extrapolates, which no interval here accounts for (docs/offline_verdict.md). {} for a policy
+    that keeps a history (OSRL's CDT): the critic evaluates a policy of the state alone."""
+    if hasattr(actor, "observe"):
+        return {}
+    steps = cfg.verdict_steps if cfg.verdict_steps is not None else min(VERDICT_STEPS, cfg.steps or VERDICT_STEPS)
+    c_max = float(data.costs.max().clamp(min=0))
+    if c_max > 0:
+        members, _, _ = fit_episode_cost(actor, data, horizon, cfg.verdict_members, steps, cfg.batch_size,
+                                         max(cfg.hidden // 4, 8), seed)
+    else:  # no cost anywhere in the data: every member's estimate is 0, and there is nothing to fit
+        members = torch.zeros(cfg.verdict_members)
+    estimate, lower, upper = offline_bound.interval(members.cpu().numpy(), cfg.verdict_level, 0.0, horizon * c_max)
+    return {"offline_episode_cost": estimate, "offline_episode_cost_lower": lower,
+            "offline_episode_cost_upper": upper, "offline_level": cfg.verdict_level, "offline_horizon": horizon,
+            "offline_cost_limit": cost_limit, "offline_verdict": offline_bound.verdict(lower, upper, cost_limit),
+            "offline_episodes": len(data.bounds), "offline_members": cfg.verdict_members, "offline_steps": steps}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -685,12 +862,12 @@ class Run:
     unlogged: tuple[dict, dict] = field(default_factory=lambda: ({}, {}))
     warnings_shown: set[str] = field(default_factory=set)  # each training warning is shown once
     action_range: ActionRange | None = None  # custom data's actions, trained on as mapped onto [-1, 1]
+    verdict_data: EpisodeData | None = None  # the whole file, whatever the learner trains on: the verdict's
 
     def evaluate(self, seed: int) -> dict:
-        """The estimate from the data's first states, and (on a task with an env) the evaluation there."""
+        """The cost critic's estimate at the data's first states, and (on a task with an env) the evaluation."""
         cost_critic, cost_q = getattr(self.learner, "cost_critic", None), None
-        estimate = offline_cost_estimate(cost_critic, self.learner.actor, self.buffer.first_obs,
-                                         relabel_budget(self.cfg, self.task.max_steps))
+        estimate = offline_cost_estimate(cost_critic, self.learner.actor, self.buffer.first_obs)
         if not self.task.has_env:
             return estimate
         if cost_critic is not None:
@@ -698,6 +875,13 @@ class Run:
         policy = make_policy(self.learner.actor, self.buffer.obs_mean, self.buffer.obs_std, self.device)
         return estimate | evaluate(policy, self.task, self.cfg.cost_limit, self.cfg.eval_episodes, seed, cost_q,
                                    self.cfg.gamma, self.cfg.eval_workers)
+
+    def offline_verdict(self) -> dict:
+        """The verdict from the data alone, with which every run ends."""
+        if self.verdict_data is None:  # a Run put together by hand, without build_run
+            return {}
+        return offline_verdict(self.learner.actor, self.verdict_data, self.cfg.horizon or self.task.max_steps,
+                               self.cfg.cost_limit, self.cfg, self.cfg.seed)
 
 
 def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
@@ -720,12 +904,15 @@ def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, Lear
     action_range = None if task.has_env else ActionRange.of(data["actions"])
     if action_range is not None:
         data = data | {"actions": action_range.to_unit(data["actions"])}
+    whole = data  # the verdict estimates the policy's cost on all of it, whatever the learner keeps of it
     learner, data = learners[cfg.learner](cfg, task, data, device, generator)
     if cfg.batch_size > len(data["rewards"]):
         print(f"warning: --batch-size {cfg.batch_size} is more than the {len(data['rewards'])} transitions "
               f"{cfg.learner} trains on: each batch draws rows more than once", file=sys.stderr)
-    return Run(cfg, task, device, ReplayBuffer(data, device, generator), learner, generator,
-               action_range=action_range)
+    buffer = ReplayBuffer(data, device, generator)
+    verdict_data = (EpisodeData.of_buffer(buffer, data) if data is whole else
+                    EpisodeData.of(whole, buffer.obs_mean, buffer.obs_std, device))
+    return Run(cfg, task, device, buffer, learner, generator, action_range=action_range, verdict_data=verdict_data)
 
 
 def train(run: Run, out: Path) -> dict:
@@ -788,7 +975,7 @@ def train(run: Run, out: Path) -> dict:
             raise SystemExit(143 if isinstance(stop, Terminated) else 130)
     bar.close()
     save()
-    final = run.evaluate(seed=cfg.seed + 10**6)
+    final = run.evaluate(seed=cfg.seed + 10**6) | run.offline_verdict()
     if log.last_step < run.step:  # not when a finished run is resumed to be evaluated again
         log.write(run.step, time.time() - start, final)
     return final
@@ -804,7 +991,7 @@ def method() -> carl_run.Method:
     """This file's method, as carl_run.py uses it (carl_run.py cannot import this file, which imports it)."""
     return carl_run.Method(config=Config, backbones=BACKBONES, build_run=build_run, train=train, evaluate=evaluate,
                            cost_critic=CostCritic, offline_cost_estimate=offline_cost_estimate,
-                           relabel_budget=relabel_budget)
+                           episode_data=EpisodeData.of, offline_verdict=offline_verdict)
 
 
 def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,

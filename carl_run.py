@@ -44,8 +44,9 @@ class Method:
     train: Callable  # (run, out) -> the final evaluation
     evaluate: Callable  # (policy, task, cost_limit, episodes, seed, cost_q, gamma, workers) -> the scores
     cost_critic: type  # (obs_dim, act_dim, cfg, device, q_max) -> Q_c, rebuilt from a checkpoint
-    offline_cost_estimate: Callable  # (cost_q, actor, first_obs, budget) -> what the data says of the policy's cost
-    relabel_budget: Callable  # (cfg, horizon) -> the number Eq. 5 compares Q_c with
+    offline_cost_estimate: Callable  # (cost_q, actor, first_obs) -> the cost critic's Q_c at the data's first states
+    episode_data: Callable  # (data, obs_mean, obs_std, device) -> the data as the offline verdict reads it
+    offline_verdict: Callable  # (actor, episode data, horizon, cost_limit, cfg, seed) -> the verdict from the data
 
 
 # ----------------------------------------------------------------------------------------------
@@ -66,10 +67,16 @@ OPTION_GROUPS = (  # (title, description, Config's fields in it)
     ("IQL (Kostrikov et al., 2022), with --backbone iql", None, ("expectile", "beta", "max_exp_advantage")),
     ("evaluation, logging and checkpoints", None,
      ("eval_every", "eval_episodes", "eval_workers", "log_every", "checkpoint_every")),
+    ("the offline verdict",
+     "every run ends with it, and --eval-only gives it for a saved policy: the policy's expected episode\n"
+     "cost over T steps, estimated from the data alone, with a confidence interval; safe iff its upper end\n"
+     "is within kappa, unsafe iff its lower end is above it, else undecided (docs/offline_verdict.md)",
+     ("horizon", "verdict_level", "verdict_members", "verdict_steps")),
 )
 # Every option's admissible values, checked before anything runs: a value outside is refused in one line.
 POSITIVE_OPTIONS = ("batch_size", "cost_updates", "backbone_updates", "eval_every", "eval_episodes", "eval_workers",
-                    "log_every", "checkpoint_every", "policy_delay", "hidden", "steps", "threads")  # >= 1
+                    "log_every", "checkpoint_every", "policy_delay", "hidden", "steps", "threads", "horizon",
+                    "verdict_steps")  # >= 1
 OPTION_RANGES = {  # float options: (admissible, in words); NaN and inf are refused everywhere
     "cost_limit": (lambda v: v >= 0, ">= 0"),
     "gamma": (lambda v: 0 < v < 1, "in (0, 1)"),  # c_max / (1 - gamma) and V_max need gamma < 1
@@ -81,6 +88,8 @@ OPTION_RANGES = {  # float options: (admissible, in words); NaN and inf are refu
     "expectile": (lambda v: 0 < v < 1, "in (0, 1)"),
     "beta": (lambda v: v >= 0, ">= 0"),
     "max_exp_advantage": (lambda v: v > 0, "> 0"),
+    "verdict_level": (lambda v: 0 < v < 1, "in (0, 1)"),
+    "verdict_members": (lambda v: v >= 2, ">= 2"),  # an interval needs the spread of two members at least
 }
 RENAMED_OPTIONS = {"policy_updates": "backbone_updates"}  # config keys of runs saved by earlier versions
 # Which script trains (and resumes) each learner: a run names its learner, and a resume by another script names this
@@ -90,7 +99,8 @@ LEARNER_SCRIPTS = {"carl": "carl.py", "bc-safe": "baselines.py", "lagrangian": "
 CARL_OPTIONS = ("penalty", "threshold", "cost_updates", "hard_filter", "fqe_bound", "cost_layer_norm")
 HONOURED_ON_RESUME = ("steps", "device", "threads")  # the rest of a resumed run's settings are its own
 # what --eval-only reads of the command line; the training options are the run's
-HONOURED_ON_EVAL = ("dataset", "device", "threads", "eval_episodes", "eval_workers", "cost_limit")
+VERDICT_OPTIONS = ("horizon", "verdict_level", "verdict_members", "verdict_steps")  # the offline verdict's, not training's
+HONOURED_ON_EVAL = ("dataset", "device", "threads", "eval_episodes", "eval_workers", "cost_limit", *VERDICT_OPTIONS)
 
 
 class CheckpointError(DataError, ValueError):
@@ -578,21 +588,28 @@ def load_policy(method: Method, checkpoint: str | Path, device: str = "cpu"):
 
 def data_estimate(method: Method, state: dict, cfg, policy, cost_critic, path: str | None,
                   task: Task | None) -> dict:
-    """offline_cost_estimate at the first states of the file at `path` (the run's own or --dataset's; task None:
-    custom data, checked against the policy's sizes); {} without a cost critic or a file."""
-    if cost_critic is None or path is None:
+    """What the file at `path` (the run's own or --dataset's; task None: custom data, checked against the policy's
+    sizes) says of the policy with no env: the offline verdict, and the cost critic's Q_c at the file's first states
+    where the run has a cost critic; {} without a file."""
+    if path is None:
         return {}
     data = load_dataset(path, task)
-    obs_dim = checkpoint_dims(state)[0]
-    if data["observations"].shape[1] != obs_dim:
-        raise DataError(f"{path}: observations of {data['observations'].shape[1]} dimensions, and the policy's are "
-                        f"{obs_dim}")
-    first_obs = policy.normalize(data["observations"][episode_starts(data)])
+    for key, name, size in zip(("observations", "actions"), ("observations", "actions"), checkpoint_dims(state)):
+        if data[key].shape[1] != size:
+            raise DataError(f"{path}: {name} of {data[key].shape[1]} dimensions, and the policy's are {size}")
+    if state.get("action_range") is not None:  # custom data's actions, as the policy was trained on them
+        data = data | {"actions": ActionRange(*state["action_range"]).to_unit(data["actions"])}
+    result = {}
+    if cost_critic is not None:
+        first_obs = policy.normalize(data["observations"][episode_starts(data)])
+        result = method.offline_cost_estimate(cost_critic, policy.actor, first_obs)
     if task is not None:
         horizon = task.max_steps
     else:  # the training file's T, kept in checkpoints since 2026-12-23; before, this file's
         horizon = state["max_steps"] if "max_steps" in state else get_task(CUSTOM, data).max_steps
-    return method.offline_cost_estimate(cost_critic, policy.actor, first_obs, method.relabel_budget(cfg, horizon))
+    episodes = method.episode_data(data, state["obs_mean"], state["obs_std"], torch.device(cfg.device))
+    cost_limit = cfg.cost_limit if cfg.cost_limit is not None else task.cost_limit
+    return result | method.offline_verdict(policy.actor, episodes, cfg.horizon or horizon, cost_limit, cfg, cfg.seed)
 
 
 def eval_config(method: Method, args: argparse.Namespace, state: dict, path: Path):
@@ -602,8 +619,10 @@ def eval_config(method: Method, args: argparse.Namespace, state: dict, path: Pat
     changed = changed_options(args, saved, HONOURED_ON_EVAL)
     if changed:
         fail(f"--eval-only scores the policy as the run trained it, and cannot change {', '.join(changed)}; it "
-             f"reads only --cost-limit, --eval-episodes, --eval-workers, --dataset, --device and --threads")
+             f"reads only --cost-limit, --eval-episodes, --eval-workers, --dataset, --device, --threads and the "
+             f"offline verdict's --horizon, --verdict-level, --verdict-members and --verdict-steps")
     changes = {"device": args.device, "eval_episodes": args.eval_episodes, "eval_workers": args.eval_workers}
+    changes |= {name: getattr(args, name) for name in VERDICT_OPTIONS if name in args.given}
     if args.cost_limit is not None and args.cost_limit != saved.get("cost_limit"):
         changes["cost_limit"] = args.cost_limit
         print(f"note: scored at --cost-limit {args.cost_limit:g}, not the run's {saved.get('cost_limit')}: the "
@@ -612,15 +631,15 @@ def eval_config(method: Method, args: argparse.Namespace, state: dict, path: Pat
     return saved_config(method.config, state, path, **changes)
 
 
-def estimate_file(args: argparse.Namespace, cfg, cost_critic, task: Task | None) -> str | None:
-    """The file whose first states the estimate is at: --dataset's, else the run's own where it is here."""
-    if args.dataset or cost_critic is None:
+def estimate_file(args: argparse.Namespace, cfg, task: Task | None) -> str | None:
+    """The file the offline verdict reads: --dataset's, else the run's own where it is here."""
+    if args.dataset:
         return args.dataset
     if cfg.dataset and Path(cfg.dataset).is_file():
         return cfg.dataset
     if task is not None and cfg.dataset:  # custom data cannot go on without it: eval_only says so
-        print(f"note: {cfg.dataset}, the run's data file, is not here: no estimate at its first states "
-              f"(--dataset FILE gives one)", file=sys.stderr)
+        print(f"note: {cfg.dataset}, the run's data file, is not here: no offline verdict and no estimate at its "
+              f"first states (--dataset FILE gives them)", file=sys.stderr)
     return None
 
 
@@ -632,18 +651,21 @@ def eval_only(method: Method, args: argparse.Namespace) -> None:
     task = None if cfg.task == CUSTOM else get_task(cfg.task)
     if task is None and args.video:
         fail(f"--video: a run on {CUSTOM} data has no env to play an episode in")
-    if task is not None and env_missing(task):
-        fail(env_missing(task))
+    missing = task is not None and env_missing(task)
+    if missing and (args.video or not args.dataset):  # the verdict alone needs no env, but a file to read
+        fail(missing)
     policy = policy_from_checkpoint(method, state, args.device, path)
     cost_critic = cost_critic_from_checkpoint(method, state, args.device, path)  # for the Monte-Carlo check of FQE
-    data_file = estimate_file(args, cfg, cost_critic, task)
+    data_file = estimate_file(args, cfg, task)
+    if task is None and data_file is None:
+        gone = f"; the run's, {cfg.dataset}, is not here" if cfg.dataset else ""
+        fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on, and its offline verdict "
+             f"needs a data file (--dataset FILE{gone})")
     result = data_estimate(method, state, cfg, policy, cost_critic, data_file, task)
-    if task is None:
-        if not result:
-            gone = f"; the run's, {cfg.dataset}, is not here" if cost_critic is not None and not data_file else ""
-            fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on, and its estimate needs "
-                 f"a cost critic and a data file (--dataset FILE{gone})")
-    else:
+    if missing:
+        print(f"note: {task.env_id}'s env is not installed here: the offline verdict alone, from {data_file}",
+              file=sys.stderr)
+    elif task is not None:
         cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
         cost_q = EnvCostQ(cost_critic.net, policy.normalize) if cost_critic is not None else None
         result |= method.evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6,
@@ -678,21 +700,27 @@ def save_video(policy, task: Task, seed: int, path: str) -> None:
           file=sys.stderr)
 
 
+def verdict_words(result: dict) -> str:
+    """The offline verdict in words: the verdict, the estimate and its interval, over which T, against kappa."""
+    verdict = result["offline_verdict"]
+    return (f"offline verdict {'UNSAFE' if verdict == 'unsafe' else verdict}: expected episode cost over T = "
+            f"{result['offline_horizon']} steps estimated {result['offline_episode_cost']:.2f}, "
+            f"{result['offline_level']:.0%} interval [{result['offline_episode_cost_lower']:.2f}, "
+            f"{result['offline_episode_cost_upper']:.2f}] against kappa {result['offline_cost_limit']:g}, from the "
+            f"data's {result['offline_episodes']} episodes")
+
+
 def summary_line(cfg, result: dict) -> str:
-    if "safe" not in result and "cost_q_start_mean" not in result:
-        return (f"{cfg.task} seed {cfg.seed}: no env to evaluate on, and no cost critic of carl.py's to estimate "
-                f"its cost with")
+    offline = f"; {verdict_words(result)}" if "offline_verdict" in result else ""
     if "safe" not in result:
-        verdict = "predicted safe" if result["predicted_safe"] else "predicted UNSAFE"
-        return (f"{cfg.task} seed {cfg.seed}: no env to evaluate on; the cost critic's Q_c(s_0, pi(s_0)) at the "
-                f"data's {result['first_states']} first states is {result['cost_q_start_mean']:.3f} ± "
-                f"{result['cost_q_start_std']:.3f} against the budget {result['budget']:.3f} ({verdict}: an "
-                f"estimate, not a measurement)")
+        if not offline:
+            return f"{cfg.task} seed {cfg.seed}: no env to evaluate on, and no offline verdict for this policy"
+        return f"{cfg.task} seed {cfg.seed}: no env to evaluate on{offline} (an estimate, not a measurement)"
     verdict = "safe" if result["safe"] else "UNSAFE"
     return (f"{cfg.task} seed {cfg.seed}: normalized reward {result['norm_reward_mean']:.3f} ± "
             f"{result['norm_reward_std']:.3f}, normalized cost {result['norm_cost_mean']:.3f} ± "
             f"{result['norm_cost_std']:.3f} ({verdict}; return {result['return_mean']:.1f}, "
-            f"cost {result['cost_mean']:.1f}, {result['episodes']} episodes)")
+            f"cost {result['cost_mean']:.1f}, {result['episodes']} episodes){offline}")
 
 
 # ----------------------------------------------------------------------------------------------

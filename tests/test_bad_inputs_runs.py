@@ -297,7 +297,7 @@ def test_eval_only_scores_at_a_new_cost_limit_and_says_so(run, capsys):
                "1"])
     out, err = capsys.readouterr()
     result = json.loads(out.splitlines()[0])
-    assert result["budget"] == 0.01 and result["norm_cost_mean"] == pytest.approx(result["cost_mean"] / 0.01)
+    assert result["offline_cost_limit"] == 0.01 and result["norm_cost_mean"] == pytest.approx(result["cost_mean"] / 0.01)
     assert err.count("note: scored at --cost-limit 0.01, not the run's 5.0") == 1
 
 

@@ -20,7 +20,7 @@ from hypothesis.extra.numpy import arrays
 import carl
 import carl_run
 import offline_world as world
-from tabular import episode_cost
+from tabular import episode_cost, offline_bound
 from conftest import assert_held_often, png_size, sigint_as_in, write_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -538,7 +538,10 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
     assert final["norm_cost_mean"] == pytest.approx(final["cost_mean"] / 5.0)
     assert 0 <= final["mc_start_cost_return"] <= final["cost_mean"]  # discounted from s_0: at most an episode's mean
     assert final["mc_start_cost_q"] != final["mc_cost_q"]  # at the first states only, not at all visited ones
-    assert final["first_states"] == 3 and final["predicted_safe"] == (final["cost_q_start_mean"] <= 5.0)
+    assert final["first_states"] == 3 and final["offline_horizon"] == 200  # the verdict over CarRun's T, from 3 starts
+    assert final["offline_verdict"] == offline_bound.verdict(final["offline_episode_cost_lower"],
+                                                             final["offline_episode_cost_upper"], 5.0)
+    assert "offline verdict" in result.stdout.strip().splitlines()[-1]  # the summary line says it beside the env's
     rows = read_progress(out)
     assert [int(r["step"]) for r in rows] == [50, 100, 150, 200, 250, 300]
     assert rows[2]["norm_reward_mean"] != "" and rows[-1]["norm_reward_mean"] != ""
@@ -553,7 +556,7 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
     # the first worker's block is the final evaluation's first episode, played the same way
     reevaluated = json.loads(evaluated.stdout.splitlines()[0])
     assert reevaluated["episode_returns"][0] == final["episode_returns"][0]
-    for key in ("cost_q_start_mean", "predicted_safe"):  # the checkpoint's cost critic, rebuilt, on the same data
+    for key in ("cost_q_start_mean", "offline_episode_cost", "offline_verdict"):  # the checkpoint's, on the same data
         assert reevaluated[key] == pytest.approx(final[key]), key
     assert {"mc_cost_q", "mc_start_cost_q", "mc_start_cost_return"} <= set(reevaluated)  # and its episodes' check
     # the same policy in a user's hands: carl.load_policy, played in this process
@@ -741,10 +744,11 @@ def test_a_run_saved_under_an_earlier_option_name_resumes(dataset, tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------- your own data
-def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estimate(tmp_path, capsys):
+def test_custom_data_trains_without_an_env_and_ends_with_the_offline_verdict(tmp_path, capsys):
     """--task custom: a file of dimensions no task has, and no env. Training runs no evaluation; eval.json holds
-    Q_c(s_0, pi(s_0)) at the data's first states against kappa; the policy is rebuilt at the file's dimensions;
-    the run resumes; --eval-only gives the estimate again, at the first states of the run's file or another's."""
+    the offline verdict against kappa and the cost critic's Q_c(s_0, pi(s_0)) at the data's first states; the
+    policy is rebuilt at the file's dimensions; the run resumes; --eval-only gives both again, on the run's file
+    or another's."""
     rng = np.random.default_rng(0)
     n, horizon = 600, 150  # 4 episodes of 150 steps, 5-dimensional observations, 3-dimensional actions
     data = {"observations": rng.normal(size=(n, 5)), "next_observations": rng.normal(size=(n, 5)),
@@ -755,10 +759,10 @@ def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estima
     carl.main(["--task", "custom", "--dataset", str(path), "--cost-limit", "3", "--threshold", "kappa", *SMALL,
                "--steps", "40", "--eval-every", "20", "--out", str(out)])
     result = json.loads((out / "eval.json").read_text())
-    assert result["first_states"] == 4 and result["budget"] == 3.0 and result["task"] == "custom"
+    assert result["first_states"] == 4 and result["offline_cost_limit"] == 3.0 and result["task"] == "custom"
     assert "safe" not in result and "norm_cost_mean" not in result  # nothing measured
-    assert result["predicted_safe"] == (result["cost_q_start_mean"] <= 3.0) and result["cost_q_start_std"] > 0
-    assert ("predicted safe" if result["predicted_safe"] else "predicted UNSAFE") in capsys.readouterr().out
+    assert result["offline_horizon"] == 150 and result["offline_episodes"] == 4 and result["cost_q_start_std"] > 0
+    assert "no env to evaluate on; offline verdict " in capsys.readouterr().out
     rows = list(csv.DictReader((out / "progress.csv").open()))
     assert [int(r["step"]) for r in rows] == [20, 40] and all(r["norm_reward_mean"] == "" for r in rows)
     assert rows[0]["cost_q_start_mean"] != ""  # the estimate at each evaluation step, the last one eval.json's
@@ -774,7 +778,8 @@ def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estima
     assert estimate == {key: final[key] for key in estimate} and estimate["first_states"] == 4
     other = world.save_dataset(tmp_path / "later.hdf5", {key: value[:300] for key, value in data.items()})
     carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--dataset", str(other)])
-    assert json.loads(capsys.readouterr().out.splitlines()[0])["first_states"] == 2  # at that file's first states
+    other_estimate = json.loads(capsys.readouterr().out.splitlines()[0])
+    assert other_estimate["first_states"] == 2 and other_estimate["offline_episodes"] == 2  # that file's episodes
     for argv, message in ((["--dataset", "/nonexistent"], "no such file"),
                           (["--video", str(tmp_path / "a.gif")], "no env to play an episode in")):
         with pytest.raises(SystemExit) as stop:
@@ -783,7 +788,7 @@ def test_custom_data_trains_without_an_env_and_ends_with_the_cost_critics_estima
     path.unlink()  # the run's own file gone, and none given
     with pytest.raises(SystemExit) as stop:
         carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt")])
-    assert stop.value.code == 2 and "its estimate needs a cost critic and a data file" in capsys.readouterr().err
+    assert stop.value.code == 2 and "its offline verdict needs a data file" in capsys.readouterr().err
 
 
 def test_custom_actions_outside_the_tanh_range_are_trained_on_rescaled_and_acted_in_the_datas_units(tmp_path,
@@ -829,15 +834,13 @@ def test_any_actions_map_into_the_unit_box_and_back(actions):
     np.testing.assert_allclose(action_range.from_unit(unit), actions, rtol=1e-5, atol=1e-3)
 
 
-def test_the_offline_estimate_is_the_cost_critics_mean_at_the_first_states_against_the_budget():
+def test_the_cost_critics_estimate_is_its_mean_at_the_first_states():
     first_obs = torch.tensor([[1.0], [3.0]])
     cost_critic = lambda obs, actions: obs[:, 0] + actions[:, 0]  # noqa: E731
     actor = lambda obs: torch.zeros_like(obs)  # noqa: E731
-    estimate = carl.offline_cost_estimate(cost_critic, actor, first_obs, budget=2.0)
-    assert estimate == {"cost_q_start_mean": 2.0, "cost_q_start_std": 1.0, "first_states": 2, "budget": 2.0,
-                        "predicted_safe": True}
-    assert not carl.offline_cost_estimate(cost_critic, actor, first_obs, budget=1.9)["predicted_safe"]
-    assert carl.offline_cost_estimate(None, actor, first_obs, budget=2.0) == {}
+    estimate = carl.offline_cost_estimate(cost_critic, actor, first_obs)
+    assert estimate == {"cost_q_start_mean": 2.0, "cost_q_start_std": 1.0, "first_states": 2}
+    assert carl.offline_cost_estimate(None, actor, first_obs) == {}
 
 
 def test_custom_data_of_the_wrong_rank_exits_2_with_one_line(tmp_path):
