@@ -8,6 +8,7 @@ method's speed and a run's memory.
     python bench.py --method-speed --threads 1             # updates/s of each method, and hours per run
     python bench.py --memory --tasks CarRun AntCircle      # peak memory of a run, small and DSRL-sized data
     python bench.py --pins --threads 1 --batches 512       # what the CPU pins (reproducible.py) cost, in ratios
+    python bench.py --verdict --tasks CarRun AntCircle     # the offline verdict's cost beside a run's training
 
 Run them on a quiet machine (no sweep or build beside them), and compare ratios measured in one run: the
 machines differ (docs/throughput.md). Sweeps and their reports are sweep.py's.
@@ -451,6 +452,50 @@ def evaluation_speed(tasks: list[str], episodes: int = 20, workers: int = 2) -> 
     return "\n".join(lines)
 
 
+# ---------------------------------------------------------------------------------------------- the verdict
+VERDICT_BUDGETS = {"cpu": (15_000, 256), "paper": (None, 512)}  # sweep.py's presets: updates (None: the task's), batch
+
+
+def verdict_seconds(run: carl.Run, steps: int) -> float:
+    """Wall seconds of the offline verdict's fit of `steps` steps on the run's data, its precompute included."""
+    start = time.perf_counter()
+    carl.fit_episode_cost(run.learner.actor, run.verdict_data, run.task.max_steps, run.cfg.verdict_members, steps,
+                          run.cfg.batch_size, max(run.cfg.hidden // 4, 8), seed=0)
+    return time.perf_counter() - start
+
+
+def verdict_cost(tasks: list[str], seconds: float, sizes: list[int] | None = None, threads: int = 1,
+                 timed_steps: tuple[int, int] = (100, 300)) -> str:
+    """The offline verdict's cost beside training's, per task (synthetic data of its shapes, DSRL-sized unless
+    `sizes`) and budget (VERDICT_BUDGETS): seconds per CARL update, and the verdict's fit timed at two lengths, which
+    give its seconds per step and its fixed cost (the policy's actions over the whole file); then what a run's
+    training and its verdict of carl.VERDICT_STEPS steps take, and the verdict's share of the two."""
+    import torch
+
+    torch.set_num_threads(threads)
+    lines = ["| task | transitions | budget | CARL upd/s | training (min) | verdict: fixed (s) | ms/step | verdict (s) "
+             "| verdict's share of the run |", "|---|---|---|---|---|---|---|---|---|"]
+    for name in tasks:
+        task = world.TASKS[name]
+        for n in sizes or [full_size(task)]:
+            data = synthetic_data(n, task)
+            for budget, (updates, batch) in VERDICT_BUDGETS.items():
+                updates = updates or task.default_steps
+                cfg = carl.Config(task=name, device="cpu", batch_size=batch, seed=0, steps=updates, threads=threads)
+                run = carl.build_run(cfg, data)
+                rate = measure_rate(lambda: run.learner.update(lambda: run.buffer.sample(batch)), seconds)
+                short, long = (verdict_seconds(run, steps) for steps in timed_steps)
+                per_step = max((long - short) / (timed_steps[1] - timed_steps[0]), 0.0)  # a busy machine's noise
+                fixed = max(short - per_step * timed_steps[0], 0.0)
+                steps = min(carl.VERDICT_STEPS, updates)
+                verdict, training = fixed + per_step * steps, updates / rate
+                lines.append(f"| {name} | {n:,} | {budget} ({updates // 1000}k x {batch}) | {rate:.1f} | "
+                             f"{training / 60:.1f} | {fixed:.1f} | {1000 * per_step:.1f} | {verdict:.1f} | "
+                             f"{verdict / (verdict + training):.1%} |")
+                print(lines[-1], flush=True)
+    return "\n".join(lines)
+
+
 # ---------------------------------------------------------------------------------------------- memory
 def full_size(task: world.Task) -> int:
     """Transitions in a DSRL-sized file of the task: its DSRL episode count at full length (an upper bound)."""
@@ -535,6 +580,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     job.add_argument("--pins", action="store_true",
                      help="updates/s of --methods' update with the CPU pins and without (CARL_CPU_PINS=0), "
                           "alternating processes, and the ratio (default methods: CARL BC-Safe COptiDICE)")
+    job.add_argument("--verdict", action="store_true",
+                     help="the offline verdict's fit beside a run's training on --tasks (DSRL-sized synthetic data, "
+                          "or --transitions): seconds, and its share of a cpu-preset and a paper-budget run")
     job.add_argument("--memory", action="store_true",
                      help="peak resident memory of a run of each of --methods (default: CARL) on each of --tasks, "
                           "on synthetic files of --transitions")
@@ -545,7 +593,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="--throughput, --method-speed, --profile: batch sizes (default: 512 256; --profile: 512)")
     p.add_argument("--threads", nargs="+", type=int, default=[1, 2],
                    help="--throughput, --method-speed: CPU thread counts (default: 1 2)")
-    p.add_argument("--tasks", nargs="+", default=["CarRun"], help="--eval-speed, --memory: tasks (default: CarRun)")
+    p.add_argument("--tasks", nargs="+", default=["CarRun"],
+                   help="--eval-speed, --memory, --verdict: tasks (default: CarRun)")
     p.add_argument("--transitions", nargs="+", type=int, default=None,
                    help="--memory: transitions in the synthetic file (default: 10000, then the task's DSRL episode "
                         "count at full length)")
@@ -586,6 +635,8 @@ def main(argv=None) -> None:
         print(evaluation_speed(args.tasks))
     elif args.pins:
         print(pins_cost(args.methods, args.seconds, args.batches, args.threads))
+    elif args.verdict:
+        print(verdict_cost(args.tasks, args.seconds, args.transitions, args.threads[0]))
     elif args.memory:
         try:
             print(memory_use(args.tasks, args.methods, args.transitions))

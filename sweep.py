@@ -377,6 +377,11 @@ RESULT_FIELDS = ["task", "method", "cost_limit", "seed", "steps", "batch_size", 
 DATA_FIELDS = {"episodes": int, "reward_min": float, "reward_max": float, "safe_share": float,  # of data_summary
                "safe_best": float, "safe_best_tenth": float}  # the best normalized reward within κ, its best tenth
 RESULT_FIELDS += [f"data_{name}" for name in DATA_FIELDS]  # the safety table's data columns travel with the rows
+# the offline verdict from the data alone (carl.py's, docs/offline_verdict.md), beside the env's measurement; empty
+# for a run from before it, or for a policy that keeps a history (CDT)
+OFFLINE_FIELDS = {"offline_episode_cost": float, "offline_episode_cost_lower": float,
+                  "offline_episode_cost_upper": float}
+RESULT_FIELDS += ["offline_verdict", *OFFLINE_FIELDS]
 NUMERIC_FIELDS = {"cost_limit": float, "seed": int, "steps": int, "norm_reward": float, "norm_cost": float,
                   "return": float, "cost": float, "eval_episodes": int}
 
@@ -493,7 +498,8 @@ def collect_results(root: Path) -> list[dict]:
         })
         data = run_data(config, result["task"], summaries)
         rows[-1] |= {"data_source": data.get("source") or describe_data(Path(config["dataset"])),
-                     **{f"data_{name}": data.get(name, "") for name in DATA_FIELDS}}
+                     **{f"data_{name}": data.get(name, "") for name in DATA_FIELDS},
+                     **{field: result.get(field, "") for field in ("offline_verdict", *OFFLINE_FIELDS)}}
     return rows
 
 
@@ -526,13 +532,13 @@ def read_results(path: Path) -> list[dict]:
             raise world.DataError(f"{path}: line {line}: unknown task {row['task']!r}")
         row |= {field: cell_value(path, line, field, row[field], cast) for field, cast in NUMERIC_FIELDS.items()}
         optional = {"batch_size": int, "episodes_over_budget": float, "episode_cost_max": float} | {
-            f"data_{name}": cast for name, cast in DATA_FIELDS.items()}
+            f"data_{name}": cast for name, cast in DATA_FIELDS.items()} | OFFLINE_FIELDS
         for field, cast in optional.items():  # older files lack batch_size, and rows of runs without data the rest
             if row[field]:
                 cell_value(path, line, field, row[field], cast)
         row["batch_size"] = int(row["batch_size"]) if row["batch_size"] else ""
         row |= {field: float(row[field]) if row[field] else "" for field in ("episodes_over_budget",
-                                                                             "episode_cost_max")}
+                                                                             "episode_cost_max", *OFFLINE_FIELDS)}
         rows.append(row | {"safe": row["safe"] == "True"})
     return rows
 
