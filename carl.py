@@ -70,8 +70,8 @@ class Config:
                                      "400k for the Safety-Gymnasium tasks); also the length of IQL's actor "
                                      "learning-rate schedule")
     batch_size: int = option(512, "transitions per update")
-    threads: int | None = option(1, "torch CPU threads (default: 1, whose numbers are the same on every machine; "
-                                    "more run faster and change the last bits)")
+    threads: int | None = option(1, "torch CPU threads (default: 1, whose numbers are the same on every AMD EPYC "
+                                    "checked, docs/datasets.md; more run faster and change the last bits)")
     # CARL
     cost_limit: float | None = option(None, "kappa, the episode cost budget (default: the task's, 5 on Bullet "
                                             "tasks, 10 on Safety-Gymnasium tasks)")
@@ -79,8 +79,8 @@ class Config:
                                   "the data) or -V_max = -R_max/(1-gamma) (Table 3)", choices=["rmax", "vmax"])
     threshold: str = option("discounted", "the rule for what Q_c is compared with: discounted, the per-step "
                                           "budget kappa(1-g^T)/((1-g)T) (OSRL's conversion of an episode budget, "
-                                          "which the paper's own CARL rows match on the Velocity tasks; the "
-                                          "default, by the paper-budget comparison of docs/discount_gap.md), kappa "
+                                          "which the paper's own CARL rows match on the Velocity tasks; chosen "
+                                          "by the paper-budget comparison of docs/discount_gap.md), kappa "
                                           "(Eq. 5 as the paper writes it), or guaranteed: kappa/(1+(T-1)(1-g)), "
                                           "the largest bound on Q_c that keeps an episode's expected cost within "
                                           "kappa (tabular/episode_cost.py)",
@@ -501,7 +501,7 @@ class CARL:
     def __init__(self, backbone: Backbone, cost_critic: CostCritic, cfg: Config, budget: float,
                  penalty_size: float):
         self.backbone, self.cost_critic, self.cfg = backbone, cost_critic, cfg
-        self.budget, self.penalty_size = budget, penalty_size  # kappa and R_max of Eq. 5 (by the rules in cfg)
+        self.budget, self.penalty_size = budget, penalty_size  # Eq. 5's budget and R_max (by --threshold, --penalty)
         self.actor = backbone.actor  # the policy being learned
         self.extra_metrics = getattr(backbone, "extra_metrics", ())
         self.description = f"Q_c budget {budget:.3f}, penalty {penalty_size:.3f}"
