@@ -17,7 +17,9 @@
      (bench_runs/cpu_sg; seeds 20 and 30 where seed 10 took under 15 minutes) and at the paper's 400k on CarCircle1
      and PointGoal1; last, the default rule on the three files cut to DSRL's reward range (DroneCircle first);
   5. files built by DSRL's own recipe (collect.py --recipe dsrl, DSRL_RECIPE_EPOCHS; bench_runs/paper_dsrl_recipe),
-     a pair of tasks at a time, the 10M-step ones of DSRL's recipe first: BC-Safe at seeds 10, 20, 30 and the
+     a pair of tasks at a time, the 10M-step ones of DSRL's recipe first: five methods at the cpu preset, whose
+     offline verdicts scripts/offline_verdict_table.py holds against their env-measured costs (bench_runs/
+     cpu_verdict); then, at the paper's budget, BC-Safe at seeds 10, 20, 30 and the
      default rule at seed 10 on each, once its file's best episode within κ is within 0.05 of DSRL's; then the
      default rule's seeds 20 and 30 where its seed 10 is close. These builds resume from their checkpoints (to the
      file of one run through), and --carry carries them too: stopped builds' checkpoints and finished files.
@@ -168,12 +170,20 @@ DSRL_RECIPE_PAIRS = [("CarRun", "BallRun"), ("BallCircle", "CarCircle"), ("Drone
                      ("AntRun", "AntCircle")]
 
 
-def dsrl_recipe_stages(out: Path) -> list[Stage]:
-    """BC-Safe (3 seeds) and the default rule's CARL (seed 10) at the paper's budget on each file built by DSRL's
-    recipe, a pair of tasks at a time and their runs interleaved, so that the pair's first two jobs build both
-    files side by side; then the default rule's seeds 20 and 30 where its seed 10 is close."""
+VERDICT_METHODS = ["CARL-discounted", "CARL", "TD3-BC-Lag", "BC-Safe", "TD3-BC"]  # the offline verdict's check
+
+
+def dsrl_recipe_stages(out: Path, verdict: Path | None = None) -> list[Stage]:
+    """On each file built by DSRL's recipe, a pair of tasks at a time, their runs interleaved so that the pair's
+    first two jobs build both files side by side: first five methods at the cpu preset (`verdict`, default
+    cpu_verdict beside `out`: the offline verdict beside the env-measured cost of 40 policies, minutes each), then
+    BC-Safe (3 seeds) and the default rule's CARL (seed 10) at the paper's budget; last, the default rule's seeds
+    20 and 30 where its seed 10 is close."""
+    verdict = verdict or out.with_name("cpu_verdict")
     stages = []
     for pair in DSRL_RECIPE_PAIRS:
+        stages += [Stage("cpu", verdict, [task], [method], [10], data="dsrl-recipe")
+                   for method in VERDICT_METHODS for task in pair]
         for method, seed in [("BC-Safe", 10), ("CARL-discounted", 10), ("BC-Safe", 20), ("BC-Safe", 30)]:
             stages += [Stage("paper", out, [task], [method], [seed], data="dsrl-recipe") for task in pair]
     close = close_tasks(out, "CARL-discounted", five_last=True)
@@ -181,7 +191,7 @@ def dsrl_recipe_stages(out: Path) -> list[Stage]:
 
 
 def plan(paper: Path, osrl: Path, sg: Path | None = None, dsrl_range: Path | None = None,
-         dsrl_recipe: Path | None = None) -> list[Stage]:
+         dsrl_recipe: Path | None = None, verdict: Path | None = None) -> list[Stage]:
     """The queue's stages in order, with today's close verdicts."""
     stages = [Stage("paper", paper, BULLET, ["CARL"], [10])]
     for task in BULLET:
@@ -213,7 +223,7 @@ def plan(paper: Path, osrl: Path, sg: Path | None = None, dsrl_range: Path | Non
                    # DroneCircle first: the other two were first started (and carried) before it, so it was
                    # the longest run left, and the longest starting first ends the three soonest on two cores
                    Stage("paper", dsrl_range, ["DroneCircle", "CarRun", "BallCircle"], [rule], [10], data="dsrl")]
-    return stages + dsrl_recipe_stages(dsrl_recipe or paper.with_name("paper_dsrl_recipe"))
+    return stages + dsrl_recipe_stages(dsrl_recipe or paper.with_name("paper_dsrl_recipe"), verdict)
 
 
 def dataset_of(task: str, data: str) -> Path:
@@ -527,6 +537,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="the runs on files cut to DSRL's reward range (default: bench_runs/paper_dsrl_range)")
     p.add_argument("--recipe-out", type=Path, default=ROOT / "bench_runs" / "paper_dsrl_recipe",
                    help="the runs on files built by DSRL's recipe (default: bench_runs/paper_dsrl_recipe)")
+    p.add_argument("--verdict-out", type=Path, default=ROOT / "bench_runs" / "cpu_verdict",
+                   help="the cpu-preset runs that check the offline verdict, on files built by DSRL's recipe "
+                        "(default: bench_runs/cpu_verdict)")
     p.add_argument("--workers", type=int, default=2, help="runs at a time (default: 2, one per core here)")
     p.add_argument("--carry", type=Path, metavar="DIR",
                    help="a folder that outlives the machine: its runs are brought back at the start, and the "
@@ -545,7 +558,8 @@ def main(argv=None) -> None:
     if argv[:1] == ["--build-then-run"]:  # a job's own body: --build-then-run TASK -- COMMAND ...
         build_then_run(argv[1], argv[3:])
     args = parse_args(argv)
-    outs = {out.name: out for out in (args.paper_out, args.osrl_out, args.sg_out, args.range_out, args.recipe_out)}
+    outs = {out.name: out for out in (args.paper_out, args.osrl_out, args.sg_out, args.range_out, args.recipe_out,
+                                      args.verdict_out)}
     if args.carry and not args.dry_run:
         bring_back(args.carry, outs)
         bring_back_builds(args.carry)
@@ -562,7 +576,7 @@ def run_queue(args: argparse.Namespace, attempted: set[Path]) -> None:
     """Rounds of the plan's runs not yet attempted, until none is left; `attempted` collects their folders."""
     failed = []
     while True:
-        stages = plan(args.paper_out, args.osrl_out, args.sg_out, args.range_out, args.recipe_out)
+        stages = plan(args.paper_out, args.osrl_out, args.sg_out, args.range_out, args.recipe_out, args.verdict_out)
         planned = [(job, steps) for job, steps in jobs_to_run(stages, set_aside=not args.dry_run)
                    if job[2] not in attempted]
         jobs = [job for job, _ in planned]

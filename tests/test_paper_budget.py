@@ -113,7 +113,7 @@ def test_a_run_exported_into_the_repository_counts_as_finished(tmp_path):
 
 def test_the_200k_runs_go_before_the_300k_and_400k_ones_where_the_order_is_free(tmp_path):
     runs = [(spec.task, spec.method) for stage in queue.plan(tmp_path, tmp_path / "osrl")
-            for spec in sweep.sweep_specs(stage.tasks, stage.methods, stage.seeds, [])]
+            if stage.data != "dsrl-recipe" for spec in sweep.sweep_specs(stage.tasks, stage.methods, stage.seeds, [])]
     lagrangian = [task for task, method in runs if method == "TD3-BC-Lag"]
     steps = [world.TASKS[task].default_steps for task in lagrangian]
     assert sorted(lagrangian) == sorted(queue.BULLET) and steps == sorted(steps) and steps[0] == 200_000
@@ -337,14 +337,20 @@ def recipe_file(task, best):
 
 
 def test_files_by_dsrls_recipe_are_built_a_pair_of_tasks_at_a_time_before_their_runs(tmp_path):
-    stages = queue.dsrl_recipe_stages(tmp_path)
-    assert all(stage.data == "dsrl-recipe" and stage.preset == "paper" for stage in stages)
-    first = [(stage.tasks, stage.methods, stage.seeds) for stage in stages[:4]]
-    assert first == [(["CarRun"], ["BC-Safe"], [10]), (["BallRun"], ["BC-Safe"], [10]),
+    stages = queue.dsrl_recipe_stages(tmp_path / "paper_dsrl_recipe")
+    assert all(stage.data == "dsrl-recipe" for stage in stages)
+    verdict = [stage for stage in stages if stage.preset == "cpu"]
+    assert {stage.out for stage in verdict} == {tmp_path / "cpu_verdict"} and len(verdict) == 40
+    first = [(stage.tasks, stage.methods, stage.preset) for stage in stages[:2]]
+    assert first == [(["CarRun"], ["CARL-discounted"], "cpu"), (["BallRun"], ["CARL-discounted"], "cpu")]
+    paper = [(stage.tasks, stage.methods, stage.seeds) for stage in stages if stage.preset == "paper"][:4]
+    assert paper == [(["CarRun"], ["BC-Safe"], [10]), (["BallRun"], ["BC-Safe"], [10]),
                      (["CarRun"], ["CARL-discounted"], [10]), (["BallRun"], ["CARL-discounted"], [10])]
+    assert stages.index(next(s for s in stages if s.tasks == ["BallCircle"])) > stages.index(
+        next(s for s in stages if s.tasks == ["BallRun"] and s.preset == "paper"))  # a pair's runs before the next's
     assert {task for stage in stages for task in stage.tasks} == set(queue.BULLET)
     jobs = queue.jobs_to_run(stages)
-    assert len(jobs) == 32 and queue.build_of(jobs[0][0][1]) == "CarRun:dsrl-recipe"
+    assert len(jobs) == 72 and queue.build_of(jobs[0][0][1]) == "CarRun:dsrl-recipe"
     assert "--dataset" in jobs[0][0][1] and str(queue.dataset_of("CarRun", "dsrl-recipe")) in jobs[0][0][1]
     assert queue.dataset_of("CarRun", "dsrl-recipe").name == "SafetyCarRun-v0.dsrl-recipe.hdf5"
 
