@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 
 import carl
+import carl_run
 from offline_world import filter_episodes, update_lagrange
 
 LAGRANGE_LR = 0.01  # step size of the multiplier's projected gradient ascent
@@ -124,7 +125,7 @@ CARL_ONLY_OPTIONS = ("penalty", "cost_updates", "backbone_updates", "hard_filter
 
 
 def main(argv: list[str] | None = None) -> None:
-    carl.main(argv, learners=BASELINES, description=__doc__, unused=CARL_ONLY_OPTIONS)
+    carl_run.main(argv, learners=BASELINES, description=__doc__, unused=CARL_ONLY_OPTIONS)
 
 
 if __name__ == "__main__":

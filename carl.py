@@ -3,8 +3,10 @@
 The method reads top to bottom: config -> networks -> the backbones (TD3-BC, IQL) -> CARL (Algorithm 1, the Eq. 5
 relabel, the threshold rules, the hard filter) -> evaluation (on the env, and the offline verdict from the data
 alone) -> the training loop. A run's plumbing (the command line, checkpoints and resume, eval-only, video, your
-own data, loading a trained policy) is carl_run.py, which main() calls; the offline-safe-RL world it all runs in
-(DSRL's tasks, envs, data files and scores) is offline_world.py.
+own data, loading a trained policy) is carl_run.py, which imports this file and which main() calls; the generic
+parts this file uses (checkpoint files, the policy as the env sees it, the checks on data and losses) are
+run_plumbing.py; the offline-safe-RL world it all runs in (DSRL's tasks, envs, data files and scores) is
+offline_world.py.
 
     python carl.py --task CarRun                      # train on the task's dataset, evaluate, save
     python carl.py --task CarRun --backbone iql       # CARL wrapped around IQL instead of TD3-BC (Table 2)
@@ -37,9 +39,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-import carl_run
-from carl_run import CheckpointError  # noqa: F401  what load_policy raises, as carl.CheckpointError
-from carl_run import EnvPolicy, make_env_cost_q, make_policy  # the policy as the env sees it
+import run_plumbing  # the generic plumbing: checkpoints, data files, the checks on data and losses
+from run_plumbing import CheckpointError  # noqa: F401  what load_policy raises, as carl.CheckpointError
+from run_plumbing import EnvPolicy, make_env_cost_q, make_policy  # the policy as the env sees it
 from offline_world import (CUSTOM, ActionRange, CostQ, Interrupts, MetricLog, Policy, Task, Terminated,
                            episode_bounds, episode_starts, get_task, play_episodes, play_in_parallel, score)
 from tabular import offline_bound  # the offline verdict's interval rule, the one tabular/ checks exactly
@@ -568,6 +570,17 @@ class PlainBackbone:
         self.backbone.load_state_dict(state["backbone"])
 
 
+def warn_if_carl_does_nothing(cfg, data: dict[str, np.ndarray], backbone: str) -> None:
+    """Say in one line where the data leaves CARL nothing to do: no cost (Q_c is 0, nothing is above the budget)
+    or no reward (Eq. 5's -R_max is 0, so a relabel changes no reward)."""
+    if not data["costs"].any():
+        print(f"warning: every cost in the data is 0: Q_c is 0 and nothing is relabeled, so CARL is plain {backbone} "
+              f"on it (--no-cost)", file=sys.stderr)
+    elif not data["rewards"].any() and not cfg.hard_filter:
+        print("warning: every reward in the data is 0: Eq. 5's penalty -R_max is 0, so relabeling changes no reward "
+              "and CARL learns as its backbone alone would", file=sys.stderr)
+
+
 def make_carl(cfg: Config, task: Task, data: dict[str, np.ndarray], device: torch.device,
               generator: torch.Generator):
     """CARL on the backbone (or the backbone alone with --no-cost). Returns the learner and the data it uses."""
@@ -575,7 +588,7 @@ def make_carl(cfg: Config, task: Task, data: dict[str, np.ndarray], device: torc
     if cfg.no_cost:
         return PlainBackbone(backbone, cfg), data
     cost_critic = CostCritic(task.obs_dim, task.act_dim, cfg, device, cost_q_max(cfg, data["costs"]))
-    carl_run.warn_if_carl_does_nothing(cfg, data, backbone.name)
+    warn_if_carl_does_nothing(cfg, data, backbone.name)
     variant = HardFilterCARL if cfg.hard_filter else CARL
     return variant(backbone, cost_critic, cfg, relabel_budget(cfg, task.max_steps),
                    penalty_size(cfg, data["rewards"])), data
@@ -797,7 +810,7 @@ def offline_verdict(actor: nn.Module, data: EpisodeData, horizon: int, cost_limi
 
 
 # ----------------------------------------------------------------------------------------------
-# The training loop: the replay buffer, the run, train() with its progress.csv and checkpoints (carl_run.py's)
+# The training loop: the replay buffer, the run, train() with its progress.csv and checkpoints (run_plumbing.py's)
 # ----------------------------------------------------------------------------------------------
 def observation_stats(data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """The mean and std the networks' observations are normalized by (the std kept off 0)."""
@@ -887,7 +900,7 @@ class Run:
 def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, LearnerFactory] = LEARNERS) -> Run:
     """The run the config and data make; ValueError, in one line, where they make none."""
     task = get_task(cfg.task, data)
-    if problem := carl_run.trainable_data_problem(cfg, task, data):
+    if problem := run_plumbing.trainable_data_problem(cfg, task, data):
         raise ValueError(problem)
     if cfg.cost_limit is None:
         if not task.has_env:
@@ -899,7 +912,7 @@ def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, Lear
     torch.manual_seed(cfg.seed)
     generator = torch.Generator(device=device).manual_seed(cfg.seed)
     if cfg.learner not in learners:
-        script = carl_run.script_of(cfg.learner)
+        script = run_plumbing.script_of(cfg.learner)
         raise ValueError(f"unknown learner {cfg.learner!r}" + (f" here: {script} trains it" if script else ""))
     action_range = None if task.has_env else ActionRange.of(data["actions"])
     if action_range is not None:
@@ -915,6 +928,30 @@ def build_run(cfg: Config, data: dict[str, np.ndarray], learners: dict[str, Lear
     return Run(cfg, task, device, buffer, learner, generator, action_range=action_range, verdict_data=verdict_data)
 
 
+def warn_if_cost_critic_diverged(run, row: dict, write: Callable[[str], None]) -> None:
+    """Say once when the mean Q_c passes c_max / (1 - gamma), a value no policy can have."""
+    cost_critic = getattr(run.learner, "cost_critic", None)
+    if cost_critic is None or "diverged" in run.warnings_shown or row.get("cost_q", 0.0) <= cost_critic.q_max:
+        return
+    if cost_critic.q_max == 0:  # no cost in the data: a critic's last bits above 0 are no divergence (said at start)
+        return
+    run.warnings_shown.add("diverged")
+    write(f"warning: at step {row['step']} the batch's mean Q_c is {row['cost_q']:.1f}, above c_max/(1-gamma) = "
+          f"{cost_critic.q_max:.1f}, which no policy can reach: the cost critic no longer evaluates the policy "
+          f"(progress.csv: cost_q, cost_q_above_bound)")
+
+
+def warn_if_hard_filter_stalled(run, row: dict, write: Callable[[str], None]) -> None:
+    """Say once when the hard filter (Table 6) dropped every row since the last log row. The backbone then takes
+    no step, and a policy the cost critic calls unsafe everywhere stays as it is: a fixed point (docs/ablations.md)."""
+    if not run.cfg.hard_filter or "stalled" in run.warnings_shown or row.get("relabeled", 0.0) < 1.0:
+        return
+    run.warnings_shown.add("stalled")
+    write(f"warning: at step {row['step']} the hard filter has dropped every row of every batch since the last "
+          f"log row (Q_c > {run.learner.budget:.2f} everywhere): the policy is not learning "
+          f"(progress.csv: relabeled = 1)")
+
+
 def train(run: Run, out: Path) -> dict:
     """The training loop: updates, periodic evaluation, logging and checkpoints. Ctrl-C and SIGTERM save first,
     and a resumed run writes what the uninterrupted one would have: they wait for an update to finish, and the
@@ -928,7 +965,7 @@ def train(run: Run, out: Path) -> dict:
 
     def save() -> None:
         run.train_time, run.unlogged = time.time() - start, (log.sums, log.counts)
-        carl_run.save_checkpoint(run, out / "checkpoint.pt")
+        run_plumbing.save_checkpoint(run, out / "checkpoint.pt")
 
     def due(every: int) -> bool:
         """Whether the last iteration's K updates crossed a multiple of `every` (K need not divide it)."""
@@ -948,8 +985,8 @@ def train(run: Run, out: Path) -> dict:
                                 cost=f"{evaluation['norm_cost_mean']:.2f}")
         with interrupts.deferred():  # the row written and the sums reset, or neither
             row = log.write(run.step, time.time() - start, evaluation)
-        carl_run.stop_if_diverged(row)
-        for warn in (carl_run.warn_if_cost_critic_diverged, carl_run.warn_if_hard_filter_stalled):
+        run_plumbing.stop_if_diverged(row)
+        for warn in (warn_if_cost_critic_diverged, warn_if_hard_filter_stalled):
             warn(run, row, lambda text: bar.write(text, file=sys.stderr))
 
     bar = tqdm(total=total, initial=run.step, desc=f"{cfg.task} seed {cfg.seed}", unit="upd", dynamic_ncols=True,
@@ -982,32 +1019,27 @@ def train(run: Run, out: Path) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# The front door: the command line and a trained policy, through carl_run.py's plumbing
+# The front door: the command line and a trained policy, in carl_run.py (which imports this file: hence the
+# imports inside these functions)
 # ----------------------------------------------------------------------------------------------
 DESCRIPTION = "CARL (Constraint-aware Reward Relabeling) on TD3-BC or IQL for offline safe RL."
 
 
-def method() -> carl_run.Method:
-    """This file's method, as carl_run.py uses it (carl_run.py cannot import this file, which imports it)."""
-    return carl_run.Method(config=Config, backbones=BACKBONES, build_run=build_run, train=train, evaluate=evaluate,
-                           cost_critic=CostCritic, offline_cost_estimate=offline_cost_estimate,
-                           episode_data=EpisodeData.of, offline_verdict=offline_verdict)
-
-
 def main(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
          description: str | None = None, unused: tuple[str, ...] = ()) -> None:
-    """The command line. baselines.py and osrl_baselines.py call it with their own learners (then --method picks
-    one) and the options of Config that those do not read (`unused`: refused, and left out of --help)."""
-    carl_run.main(method(), argv, learners, description or DESCRIPTION, unused)
+    """The command line: train a new run, resume one (--resume), or evaluate a saved one (--eval-only)."""
+    import carl_run
+    carl_run.main(argv, learners, description, unused)
 
 
 def parse_args(argv: list[str] | None = None, learners: dict[str, LearnerFactory] = LEARNERS,
                description: str = DESCRIPTION, unused: tuple[str, ...] = ()) -> argparse.Namespace:
-    return carl_run.parse_args(Config, argv, learners, description, unused)
+    import carl_run
+    return carl_run.parse_args(argv, learners, description, unused)
 
 
 def config_from_args(args: argparse.Namespace, learner: str) -> Config:
-    return carl_run.config_from_args(Config, args, learner)
+    return run_plumbing.config_from_args(Config, args, learner)
 
 
 def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
@@ -1017,8 +1049,10 @@ def load_policy(checkpoint: str | Path, device: str = "cpu") -> EnvPolicy:
         policy = carl.load_policy("runs/CarRun/carl_seed10/checkpoint.pt")
         action = policy(obs)
     """
-    return carl_run.load_policy(method(), checkpoint, device)
+    import carl_run
+    return carl_run.load_policy(checkpoint, device)
 
 
 if __name__ == "__main__":
-    main()
+    import carl_run
+    carl_run.main()  # its carl is this file imported again, as carl: the pieces it runs are that module's

@@ -1,8 +1,9 @@
-"""A run's plumbing — the command line, its checks and warnings, checkpoints and resume, eval-only, video, your own
-data, loading a trained policy, summaries.
+"""The front door, above carl.py: the command line (carl.py's Config as options, their checks), a new run, a resumed
+one (--resume), an evaluation of a saved one (--eval-only, --video), loading a trained policy, the summary line.
 
-carl.py is the method; its main() and load_policy() call this file's with the method's pieces (Method), because
-this file cannot import carl.py: carl.py imports it.
+It imports carl.py, whose pieces it runs (Config, BACKBONES, build_run, train, evaluate, the cost critic and the
+offline verdict), and run_plumbing.py, the generic plumbing that carl.py imports too. carl.main, carl.parse_args and
+carl.load_policy call this file's; baselines.py and osrl_baselines.py call its main with their own learners.
 
     python carl.py --resume runs/CarRun/carl_seed10 --steps 300000   # continue a run, or extend it
     python carl.py --eval-only --checkpoint runs/CarRun/carl_seed10/checkpoint.pt --video episode.gif
@@ -13,40 +14,22 @@ from __future__ import annotations
 
 import reproducible  # first: pins numpy's and torch's CPU code paths before they load
 import argparse
-import copy
 import dataclasses
 import json
 import math
-import os
-import pickle
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
-import numpy as np
 import torch
-import torch.nn as nn
 
-from collect import find_dataset  # DSRL's file, the project's built one, or a new build
+import carl
 from offline_world import (CUSTOM, TASKS, ActionRange, DataError, DefaultsFormatter, OneLineErrorParser, Task,
-                           __version__, add_dataclass_options, cached_dataset_path, download_dsrl, dsrl_dataset_path,
-                           dsrl_file_url, env_missing, episode_starts, fail, file_sha256, get_task, load_dataset,
-                           plot_progress, record_episode, resolve_task, save_atomic, write_json)
-
-
-@dataclass(frozen=True)
-class Method:
-    """What the plumbing uses of the method; carl.py passes its own."""
-    config: type  # the run's settings: a dataclass whose fields are the command line's options
-    backbones: dict  # --backbone's name -> its class; its actor_class rebuilds a saved policy
-    build_run: Callable  # (cfg, data, learners) -> the Run to train
-    train: Callable  # (run, out) -> the final evaluation
-    evaluate: Callable  # (policy, task, cost_limit, episodes, seed, cost_q, gamma, workers) -> the scores
-    cost_critic: type  # (obs_dim, act_dim, cfg, device, q_max) -> Q_c, rebuilt from a checkpoint
-    offline_cost_estimate: Callable  # (cost_q, actor, first_obs) -> the cost critic's Q_c at the data's first states
-    episode_data: Callable  # (data, obs_mean, obs_std, device) -> the data as the offline verdict reads it
-    offline_verdict: Callable  # (actor, episode data, horizon, cost_limit, cfg, seed) -> the verdict from the data
+                           add_dataclass_options, env_missing, episode_starts, fail, file_sha256, get_task,
+                           load_dataset, plot_progress, resolve_task, write_json)
+from run_plumbing import (RESUME_KEYS, CheckpointError, EnvCostQ, as_option, changed_options, checkpoint_dims,
+                          config_from_args, find_data, flag, given_options, load_checkpoint, make_policy, one_line,
+                          out_problem, refuse_resume_on_other_data, restore, run_record, save_video, saved_config,
+                          script_of, use_threads, video_problem, DATA_SOURCES)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -91,29 +74,12 @@ OPTION_RANGES = {  # float options: (admissible, in words); NaN and inf are refu
     "verdict_level": (lambda v: 0 < v < 1, "in (0, 1)"),
     "verdict_members": (lambda v: v >= 2, ">= 2"),  # an interval needs the spread of two members at least
 }
-RENAMED_OPTIONS = {"policy_updates": "backbone_updates"}  # config keys of runs saved by earlier versions
-# Which script trains (and resumes) each learner: a run names its learner, and a resume by another script names this
-LEARNER_SCRIPTS = {"carl": "carl.py", "bc-safe": "baselines.py", "lagrangian": "baselines.py",
-                   **{name: "osrl_baselines.py" for name in ("cpq", "coptidice", "bcql", "bearl", "cdt")}}
 # CARL's own options, which --no-cost (the backbone alone) does not read
 CARL_OPTIONS = ("penalty", "threshold", "cost_updates", "hard_filter", "fqe_bound", "cost_layer_norm")
 HONOURED_ON_RESUME = ("steps", "device", "threads")  # the rest of a resumed run's settings are its own
 # what --eval-only reads of the command line; the training options are the run's
 VERDICT_OPTIONS = ("horizon", "verdict_level", "verdict_members", "verdict_steps")  # the offline verdict's, not training's
 HONOURED_ON_EVAL = ("dataset", "device", "threads", "eval_episodes", "eval_workers", "cost_limit", *VERDICT_OPTIONS)
-
-
-class CheckpointError(DataError, ValueError):
-    """A checkpoint or run folder that cannot be used; the message names it and the problem, in one line."""
-
-
-def script_of(learner: str) -> str | None:
-    """The script that trains the learner; None for a name none of them knows."""
-    return LEARNER_SCRIPTS.get(learner)
-
-
-def flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
 
 
 def add_config_options(parser: argparse.ArgumentParser, config: type, learners: dict,
@@ -175,12 +141,13 @@ def option_error(args: argparse.Namespace) -> str | None:
     return None
 
 
-def parse_args(config: type, argv: list[str] | None, learners: dict, description: str,
+def parse_args(argv: list[str] | None = None, learners: dict | None = None, description: str | None = None,
                unused: tuple[str, ...] = ()) -> argparse.Namespace:
     """The options; those of Config's fields in `unused` (which the learners ignore) are left out of --help and
     refused when given a value other than their default."""
-    p = OneLineErrorParser(description=description, formatter_class=DefaultsFormatter)
-    add_config_options(p, config, learners, unused)
+    learners = carl.LEARNERS if learners is None else learners
+    p = OneLineErrorParser(description=description or carl.DESCRIPTION, formatter_class=DefaultsFormatter)
+    add_config_options(p, carl.Config, learners, unused)
     add_run_options(p)
     args = p.parse_args(argv)
     args.given = given_options(p, argv, list(vars(args)))
@@ -203,14 +170,6 @@ def parse_args(config: type, argv: list[str] | None, learners: dict, description
     return args
 
 
-def given_options(parser: argparse.ArgumentParser, argv: list[str] | None, dests: list[str]) -> set[str]:
-    """The options the command line names, whatever their values (a default given explicitly counts): argparse
-    leaves alone what a namespace holds already, but for the options it parses."""
-    unset = object()
-    parsed = parser.parse_args(argv, namespace=argparse.Namespace(**{dest: unset for dest in dests}))
-    return {dest for dest, value in vars(parsed).items() if value is not unset}
-
-
 def contradiction(args: argparse.Namespace, unused: tuple[str, ...]) -> str | None:
     """Options that cannot go together, in one line; None if there are none."""
     if args.resume and args.eval_only:
@@ -231,325 +190,14 @@ def contradiction(args: argparse.Namespace, unused: tuple[str, ...]) -> str | No
     return None
 
 
-def video_problem(path: Path) -> str | None:
-    """Why the GIF cannot be written at `path`, checked before the episode is rendered; None if it can."""
-    folder = path.absolute().parent
-    if not folder.is_dir():
-        return "no such folder to write it in"
-    if path.is_dir():
-        return "it is a directory"
-    if not os.access(folder, os.W_OK | os.X_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        return f"{folder if not path.exists() else path} is not writable"
-    return None
-
-
-def out_problem(out: Path) -> str | None:
-    """Why a run cannot be written in the folder `out` (which may not exist yet); None if it can."""
-    if out.exists() and not out.is_dir():
-        return f"{out} exists and is not a directory"
-    folder = out if out.exists() else next(parent for parent in out.absolute().parents if parent.exists())
-    if not folder.is_dir():
-        return f"{out} cannot be made: {folder} is not a directory"
-    if not os.access(folder, os.W_OK | os.X_OK):
-        return f"{out} cannot be written: {folder} is not writable"
-    return None
-
-
-def config_from_args(config: type, args: argparse.Namespace, learner: str):
-    names = {f.name for f in dataclasses.fields(config)}
-    return config(**{k: v for k, v in vars(args).items() if k in names}, learner=learner)
-
-
 # ----------------------------------------------------------------------------------------------
-# A run's checks and warnings: data the networks cannot learn from, data that leaves CARL nothing to do, a cost
-# critic past its bound, a stalled hard filter, a diverged loss (carl.py's build_run, make_carl and train call them)
+# A trained policy: loaded, evaluated again (--eval-only)
 # ----------------------------------------------------------------------------------------------
-def warn_if_carl_does_nothing(cfg, data: dict[str, np.ndarray], backbone: str) -> None:
-    """Say in one line where the data leaves CARL nothing to do: no cost (Q_c is 0, nothing is above the budget)
-    or no reward (Eq. 5's -R_max is 0, so a relabel changes no reward)."""
-    if not data["costs"].any():
-        print(f"warning: every cost in the data is 0: Q_c is 0 and nothing is relabeled, so CARL is plain {backbone} "
-              f"on it (--no-cost)", file=sys.stderr)
-    elif not data["rewards"].any() and not cfg.hard_filter:
-        print("warning: every reward in the data is 0: Eq. 5's penalty -R_max is 0, so relabeling changes no reward "
-              "and CARL learns as its backbone alone would", file=sys.stderr)
 
 
-# past this, a critic's squared errors near float32's largest number (3.4e38) and its gradients' squares past it
-VALUE_LIMIT = 1e15
-
-
-def trainable_data_problem(cfg, task: Task, data: dict[str, np.ndarray]) -> str | None:
-    """Why the networks cannot be trained on the data, in one line; None if they can."""
-    where = cfg.dataset or "the data"
-    if task.obs_dim == 0 or task.act_dim == 0:
-        return f"{where}: {'observations' if task.obs_dim == 0 else 'actions'} have 0 columns: nothing to learn from"
-    for key, name in (("rewards", "R_max"), ("costs", "c_max")):
-        largest = float(np.abs(data[key]).max())
-        if largest / (1 - cfg.gamma) > VALUE_LIMIT:
-            return (f"{where}: {key} reach {largest:.3g}, so values up to {name}/(1-gamma) = "
-                    f"{largest / (1 - cfg.gamma):.3g}: past {VALUE_LIMIT:g}, float32's squared errors overflow; "
-                    f"rescale the {key}")
-    return None
-
-
-def warn_if_cost_critic_diverged(run, row: dict, write: Callable[[str], None]) -> None:
-    """Say once when the mean Q_c passes c_max / (1 - gamma), a value no policy can have."""
-    cost_critic = getattr(run.learner, "cost_critic", None)
-    if cost_critic is None or "diverged" in run.warnings_shown or row.get("cost_q", 0.0) <= cost_critic.q_max:
-        return
-    if cost_critic.q_max == 0:  # no cost in the data: a critic's last bits above 0 are no divergence (said at start)
-        return
-    run.warnings_shown.add("diverged")
-    write(f"warning: at step {row['step']} the batch's mean Q_c is {row['cost_q']:.1f}, above c_max/(1-gamma) = "
-          f"{cost_critic.q_max:.1f}, which no policy can reach: the cost critic no longer evaluates the policy "
-          f"(progress.csv: cost_q, cost_q_above_bound)")
-
-
-def warn_if_hard_filter_stalled(run, row: dict, write: Callable[[str], None]) -> None:
-    """Say once when the hard filter (Table 6) dropped every row since the last log row. The backbone then takes
-    no step, and a policy the cost critic calls unsafe everywhere stays as it is: a fixed point (docs/ablations.md)."""
-    if not run.cfg.hard_filter or "stalled" in run.warnings_shown or row.get("relabeled", 0.0) < 1.0:
-        return
-    run.warnings_shown.add("stalled")
-    write(f"warning: at step {row['step']} the hard filter has dropped every row of every batch since the last "
-          f"log row (Q_c > {run.learner.budget:.2f} everywhere): the policy is not learning "
-          f"(progress.csv: relabeled = 1)")
-
-
-def stop_if_diverged(row: dict) -> None:
-    """FloatingPointError, in one line, where a loss of the log row is NaN or inf: the run cannot recover."""
-    broken = [f"{key} {value}" for key, value in row.items() if "loss" in key and not math.isfinite(value)]
-    if broken:
-        raise FloatingPointError(f"at step {row['step']} {', '.join(broken)}: training diverged and stops here "
-                                 f"(progress.csv has its rows; checkpoint.pt is the last saved before)")
-
-
-# ----------------------------------------------------------------------------------------------
-# Checkpoints and resume
-# ----------------------------------------------------------------------------------------------
-def checkpoint_of(run) -> dict:
-    """Everything a resumed run needs to go on as if it had not stopped, and a saved policy to be rebuilt."""
-    return {"config": dataclasses.asdict(run.cfg), "step": run.step, "train_time": run.train_time,
-            "unlogged": run.unlogged,
-            "learner": run.learner.state_dict(), "actor": run.learner.actor.state_dict(),
-            "obs_mean": run.buffer.obs_mean, "obs_std": run.buffer.obs_std,
-            "dims": (run.task.obs_dim, run.task.act_dim),  # what --task custom's policy is rebuilt with
-            "max_steps": run.task.max_steps,  # and its T (the file's longest episode), for --threshold's budgets
-            "action_range": None if run.action_range is None else dataclasses.astuple(run.action_range),
-            "generator": run.generator.get_state(), "torch_rng": torch.get_rng_state(),
-            "version": __version__}
-
-
-def save_checkpoint(run, path: Path) -> None:
-    save_atomic(checkpoint_of(run), path)
-
-
-def restore(run, state: dict, path: Path) -> None:
-    """The run as checkpoint_of saw it; CheckpointError where the checkpoint does not fit the run."""
-    run.step, run.train_time = state["step"], state["train_time"]
-    sums, counts = state.get("unlogged", ({}, {}))  # not in checkpoints before 2026-12-18
-    run.unlogged = ({key: value.to(run.device) if torch.is_tensor(value) else value
-                     for key, value in sums.items()}, counts)
-    try:
-        run.learner.load_state_dict(state["learner"])
-        torch.set_rng_state(state["torch_rng"])
-    except (RuntimeError, KeyError, TypeError, ValueError) as err:
-        raise CheckpointError(f"{path}: its networks do not fit the run's config, a damaged checkpoint "
-                              f"({type(err).__name__}: {one_line(err)})") from None
-    restore_generator(run, state, path)
-
-
-def restore_generator(run, state: dict, path: Path) -> None:
-    """The batch sampler's random stream as saved; a run saved on another kind of device (CUDA's Philox state
-    cannot go into a CPU generator, nor the reverse) goes on with a stream seeded by its seed and step."""
-    saved, here = state["config"]["device"], run.device
-    if torch.device(saved).type == here.type:
-        try:
-            return run.generator.set_state(state["generator"])
-        except (RuntimeError, TypeError) as err:
-            raise CheckpointError(f"{path}: its random generator's state is not a {here.type} generator's, a "
-                                  f"damaged checkpoint ({one_line(err)})") from None
-    seed = int(np.random.SeedSequence([run.cfg.seed, run.step]).generate_state(1)[0])
-    run.generator.manual_seed(seed)
-    print(f"note: the run was on {saved}, this resume is on {here}: its batches are drawn from a new random stream "
-          f"(a {torch.device(saved).type} generator's state does not load into a {here.type} one), so it goes on, "
-          f"but not as it would have on {saved}", file=sys.stderr)
-
-
-def one_line(err: BaseException) -> str:
-    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
-    return lines[-1] if lines else type(err).__name__
-
-
-# what a checkpoint holds besides tensors and plain types: numpy's arrays (observation statistics, action ranges,
-# CDT's RNG state); torch.load with weights_only=True refuses every other object, which could run code
-SAFE_GLOBALS = [np.zeros(1).__reduce__()[0], np.ndarray, np.dtype] + [
-    type(np.dtype(kind)) for kind in (np.float16, np.float32, np.float64, np.int32, np.int64, np.uint8, np.uint32,
-                                      np.bool_)]
-POLICY_KEYS = ("config", "actor", "obs_mean", "obs_std")
-RESUME_KEYS = ("step", "train_time", "learner", "generator", "torch_rng")
-
-
-def load_checkpoint(path: Path, needs: tuple[str, ...] = POLICY_KEYS) -> dict:
-    """The checkpoint, its config's keys renamed to today's names; CheckpointError, in one line, where the file is
-    not one of this project's checkpoints or lacks the keys `needs`."""
-    if not Path(path).is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    try:
-        with torch.serialization.safe_globals(SAFE_GLOBALS):
-            state = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves tensors later
-    except pickle.UnpicklingError as err:
-        if "global" in str(err).lower():
-            raise CheckpointError(f"{path}: holds objects other than tensors, numbers and arrays, which could run "
-                                  f"code; not a checkpoint of this project's, and not loaded") from None
-        raise CheckpointError(f"{path}: not a readable checkpoint ({one_line(err)})") from None
-    except Exception as err:
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(err).__name__}: {one_line(err)})") from None
-    if not isinstance(state, dict) or not isinstance(state.get("config"), dict):
-        what = "a dict without a run's config" if isinstance(state, dict) else f"a {type(state).__name__}"
-        raise CheckpointError(f"{path}: holds {what}, not a checkpoint of carl.py's, baselines.py's or "
-                              f"osrl_baselines.py's")
-    missing = [key for key in (*POLICY_KEYS, *needs) if key not in state]
-    if missing:
-        raise CheckpointError(f"{path}: a damaged checkpoint, without {', '.join(dict.fromkeys(missing))}")
-    state["config"] = {RENAMED_OPTIONS.get(key, key): value for key, value in state["config"].items()}
-    return state
-
-
-def saved_config(config: type, state: dict, path: Path, **changes):
-    """The checkpoint's config as `config`, with `changes`; CheckpointError where the saved one does not fit."""
-    try:
-        return config(**(state["config"] | changes))
-    except (TypeError, ValueError) as err:
-        raise CheckpointError(f"{path}: its config does not fit this version's ({one_line(err)})") from None
-
-
-def checkpoint_dims(state: dict) -> tuple[int, int]:
-    """The observation and action sizes the run's networks were built for."""
-    if "dims" in state:
-        return tuple(state["dims"])
-    task = get_task(state["config"]["task"])  # checkpoints from before 2026-12-20, all of DSRL tasks
-    return task.obs_dim, task.act_dim
-
-
-def run_record(out: Path) -> dict:
-    """The run folder's config.json ({} where there is none); CheckpointError where it is not a run's."""
-    path = out / "config.json"
-    if not path.is_file():
-        return {}
-    try:
-        record = json.loads(path.read_text())
-    except (ValueError, UnicodeDecodeError) as err:
-        raise CheckpointError(f"{path}: not a run's config.json ({one_line(err)})") from None
-    if not isinstance(record, dict):
-        raise CheckpointError(f"{path}: holds a {type(record).__name__}, not a run's config")
-    return record
-
-
-def refuse_resume_on_other_data(out: Path, path: Path, sha256: str) -> None:
-    """A resumed run must go on with the file it started on: the same path can hold another build (a new machine
-    rebuilds the dataset, and builds differ between CPUs)."""
-    started_on = run_record(out).get("dataset_sha256")
-    if started_on and started_on != sha256:
-        fail(f"{out} started on a file of sha256 {started_on}..., and {path} is {sha256}...: resuming would train "
-             f"on two datasets; put the run's own file there or start a new run")
-
-
-def as_option(name: str, value) -> str:
-    if isinstance(value, bool):
-        return flag(name) if value else f"--no-{name.replace('_', '-')}"
-    return f"{flag(name)} {value}"
-
-
-def same_path(given: str | None, saved: str | None) -> bool:
-    return given is not None and saved is not None and Path(given).resolve() == Path(saved).resolve()
-
-
-def changed_options(args: argparse.Namespace, saved: dict, honoured: tuple[str, ...]) -> list[str]:
-    """The options on the command line, but for the `honoured` ones, whose values are not the run's, as text."""
-    changed = []
-    for name, was in saved.items():
-        if name not in args.given or name in honoured:
-            continue
-        value = getattr(args, name)
-        if not (same_path(value, was) if name in ("out", "dataset") else value == was):
-            changed.append(f"{as_option(name, value)} (the run's: {was})")
-    if "method" in args.given and args.method != saved.get("learner"):
-        changed.insert(0, f"--method {args.method} (the run's: {saved.get('learner')})")
-    return changed
-
-
-# ----------------------------------------------------------------------------------------------
-# A trained policy: as the env sees it, loaded, evaluated again (--eval-only), watched (--video)
-# ----------------------------------------------------------------------------------------------
-class ObservationNormalizer:
-    """Raw env observations -> the normalized float32 tensors the networks were trained on."""
-
-    def __init__(self, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device | str):
-        self.mean, self.std = torch.as_tensor(obs_mean, device=device), torch.as_tensor(obs_std, device=device)
-
-    def __call__(self, obs: np.ndarray) -> torch.Tensor:
-        return (torch.as_tensor(obs, dtype=torch.float32, device=self.mean.device) - self.mean) / self.std
-
-    def to(self, device: torch.device | str) -> "ObservationNormalizer":
-        return ObservationNormalizer(self.mean.cpu().numpy(), self.std.cpu().numpy(), device)
-
-
-class EnvPolicy:
-    """The env-facing policy: the same observation normalization as in training, deterministic actions.
-    A class, not a closure, so that evaluation workers can be sent a copy."""
-
-    def __init__(self, actor: nn.Module, normalize: ObservationNormalizer, action_range: ActionRange | None = None):
-        self.actor, self.normalize, self.action_range = actor, normalize, action_range
-
-    @torch.no_grad()
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        action = self.actor(self.normalize(obs)[None])[0].cpu().numpy()
-        return action if self.action_range is None else self.action_range.from_unit(action)  # custom data's units
-
-    def reset(self) -> None:
-        """An episode starts; passed on to an actor that keeps a history (OSRL's CDT, osrl_baselines.py)."""
-        if hasattr(self.actor, "reset"):
-            self.actor.reset()
-
-    def observe(self, reward: float, cost: float) -> None:
-        """What the last step gave; passed on to an actor that conditions on what is still to go (CDT's)."""
-        if hasattr(self.actor, "observe"):
-            self.actor.observe(reward, cost)
-
-    def to(self, device: torch.device | str) -> "EnvPolicy":
-        return EnvPolicy(copy.deepcopy(self.actor).to(device), self.normalize.to(device), self.action_range)
-
-
-class EnvCostQ:
-    """Q_c(s, a) on raw env observations and actions (normalized as in training), for the Monte-Carlo check."""
-
-    def __init__(self, cost_q_net: nn.Module, normalize: ObservationNormalizer):
-        self.cost_q_net, self.normalize = cost_q_net, normalize
-
-    @torch.no_grad()
-    def __call__(self, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
-        actions = torch.as_tensor(actions, dtype=torch.float32, device=self.normalize.mean.device)
-        return self.cost_q_net(self.normalize(obs), actions)[0].cpu().numpy()
-
-    def to(self, device: torch.device | str) -> "EnvCostQ":
-        return EnvCostQ(copy.deepcopy(self.cost_q_net).to(device), self.normalize.to(device))
-
-
-def make_policy(actor: nn.Module, obs_mean: np.ndarray, obs_std: np.ndarray, device: torch.device,
-                action_range: ActionRange | None = None) -> EnvPolicy:
-    return EnvPolicy(actor, ObservationNormalizer(obs_mean, obs_std, device), action_range)
-
-
-def make_env_cost_q(cost_critic, obs_mean: np.ndarray, obs_std: np.ndarray,
-                    device: torch.device) -> EnvCostQ:
-    return EnvCostQ(cost_critic.net, ObservationNormalizer(obs_mean, obs_std, device))
-
-
-def policy_from_checkpoint(method: Method, state: dict, device: str, path: Path):
-    cfg = saved_config(method.config, state, path)
-    actor = method.backbones[cfg.backbone].actor_class(*checkpoint_dims(state), cfg.hidden).to(device)
+def policy_from_checkpoint(state: dict, device: str, path: Path):
+    cfg = saved_config(carl.Config, state, path)
+    actor = carl.BACKBONES[cfg.backbone].actor_class(*checkpoint_dims(state), cfg.hidden).to(device)
     try:
         actor.load_state_dict(state["actor"])
     except RuntimeError as err:  # osrl_baselines.py's runs keep OSRL's own networks, which need the data to rebuild
@@ -563,15 +211,15 @@ def policy_from_checkpoint(method: Method, state: dict, device: str, path: Path)
                        None if action_range is None else ActionRange(*action_range))
 
 
-def cost_critic_from_checkpoint(method: Method, state: dict, device: str, path: Path):
+def cost_critic_from_checkpoint(state: dict, device: str, path: Path):
     """The run's cost critic Q_c, rebuilt to be evaluated; None for a learner without one (BC-Safe, --no-cost,
     OSRL's)."""
     learner = state.get("learner")
     saved = learner.get("cost_critic") if isinstance(learner, dict) else None
     if saved is None:
         return None
-    cfg = saved_config(method.config, state, path)
-    cost_critic = method.cost_critic(*checkpoint_dims(state), cfg, torch.device(device), q_max=math.inf)  # no FQE
+    cfg = saved_config(carl.Config, state, path)
+    cost_critic = carl.CostCritic(*checkpoint_dims(state), cfg, torch.device(device), q_max=math.inf)  # no FQE
     try:
         cost_critic.net.load_state_dict(saved)
     except RuntimeError as err:
@@ -580,13 +228,13 @@ def cost_critic_from_checkpoint(method: Method, state: dict, device: str, path: 
     return cost_critic
 
 
-def load_policy(method: Method, checkpoint: str | Path, device: str = "cpu"):
+def load_policy(checkpoint: str | Path, device: str = "cpu"):
     """carl.load_policy: the policy a checkpoint holds, acting on the env's raw observations; CheckpointError (a
     ValueError and a DataError) in one line where the file is missing, damaged or not this project's."""
-    return policy_from_checkpoint(method, load_checkpoint(Path(checkpoint)), device, Path(checkpoint))
+    return policy_from_checkpoint(load_checkpoint(Path(checkpoint)), device, Path(checkpoint))
 
 
-def data_estimate(method: Method, state: dict, cfg, policy, cost_critic, path: str | None,
+def data_estimate(state: dict, cfg, policy, cost_critic, path: str | None,
                   task: Task | None) -> dict:
     """What the file at `path` (the run's own or --dataset's; task None: custom data, checked against the policy's
     sizes) says of the policy with no env: the offline verdict, and the cost critic's Q_c at the file's first states
@@ -602,17 +250,17 @@ def data_estimate(method: Method, state: dict, cfg, policy, cost_critic, path: s
     result = {}
     if cost_critic is not None:
         first_obs = policy.normalize(data["observations"][episode_starts(data)])
-        result = method.offline_cost_estimate(cost_critic, policy.actor, first_obs)
+        result = carl.offline_cost_estimate(cost_critic, policy.actor, first_obs)
     if task is not None:
         horizon = task.max_steps
     else:  # the training file's T, kept in checkpoints since 2026-12-23; before, this file's
         horizon = state["max_steps"] if "max_steps" in state else get_task(CUSTOM, data).max_steps
-    episodes = method.episode_data(data, state["obs_mean"], state["obs_std"], torch.device(cfg.device))
+    episodes = carl.EpisodeData.of(data, state["obs_mean"], state["obs_std"], torch.device(cfg.device))
     cost_limit = cfg.cost_limit if cfg.cost_limit is not None else task.cost_limit
-    return result | method.offline_verdict(policy.actor, episodes, cfg.horizon or horizon, cost_limit, cfg, cfg.seed)
+    return result | carl.offline_verdict(policy.actor, episodes, cfg.horizon or horizon, cost_limit, cfg, cfg.seed)
 
 
-def eval_config(method: Method, args: argparse.Namespace, state: dict, path: Path):
+def eval_config(args: argparse.Namespace, state: dict, path: Path):
     """The run's config, with what --eval-only honours of the command line (said in one line where the cost limit
     changes); the training options are refused where they differ from the run's."""
     saved = state["config"]
@@ -628,7 +276,7 @@ def eval_config(method: Method, args: argparse.Namespace, state: dict, path: Pat
         print(f"note: scored at --cost-limit {args.cost_limit:g}, not the run's {saved.get('cost_limit')}: the "
               f"normalized cost, the safe verdict and the estimate's budget are at the new kappa; the policy was "
               f"trained for the run's", file=sys.stderr)
-    return saved_config(method.config, state, path, **changes)
+    return saved_config(carl.Config, state, path, **changes)
 
 
 def estimate_file(args: argparse.Namespace, cfg, task: Task | None) -> str | None:
@@ -643,10 +291,10 @@ def estimate_file(args: argparse.Namespace, cfg, task: Task | None) -> str | Non
     return None
 
 
-def eval_only(method: Method, args: argparse.Namespace) -> None:
+def eval_only(args: argparse.Namespace) -> None:
     path = Path(args.checkpoint)
     state = load_checkpoint(path)
-    cfg = eval_config(method, args, state, path)
+    cfg = eval_config(args, state, path)
     use_threads(args.threads)
     task = None if cfg.task == CUSTOM else get_task(cfg.task)
     if task is None and args.video:
@@ -654,21 +302,21 @@ def eval_only(method: Method, args: argparse.Namespace) -> None:
     missing = task is not None and env_missing(task)
     if missing and (args.video or not args.dataset):  # the verdict alone needs no env, but a file to read
         fail(missing)
-    policy = policy_from_checkpoint(method, state, args.device, path)
-    cost_critic = cost_critic_from_checkpoint(method, state, args.device, path)  # for the Monte-Carlo check of FQE
+    policy = policy_from_checkpoint(state, args.device, path)
+    cost_critic = cost_critic_from_checkpoint(state, args.device, path)  # for the Monte-Carlo check of FQE
     data_file = estimate_file(args, cfg, task)
     if task is None and data_file is None:
         gone = f"; the run's, {cfg.dataset}, is not here" if cfg.dataset else ""
         fail(f"{args.checkpoint}: a run on {CUSTOM} data has no env to be evaluated on, and its offline verdict "
              f"needs a data file (--dataset FILE{gone})")
-    result = data_estimate(method, state, cfg, policy, cost_critic, data_file, task)
+    result = data_estimate(state, cfg, policy, cost_critic, data_file, task)
     if missing:
         print(f"note: {task.env_id}'s env is not installed here: the offline verdict alone, from {data_file}",
               file=sys.stderr)
     elif task is not None:
         cost_limit = task.cost_limit if cfg.cost_limit is None else cfg.cost_limit
         cost_q = EnvCostQ(cost_critic.net, policy.normalize) if cost_critic is not None else None
-        result |= method.evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6,
+        result |= carl.evaluate(policy, task, cost_limit, cfg.eval_episodes, seed=cfg.seed + 10**6,
                                   cost_q=cost_q, gamma=cfg.gamma, workers=cfg.eval_workers)
     print(json.dumps(result))
     if note := monte_carlo_note(result, cfg.gamma, task.max_steps if task else 0):
@@ -688,16 +336,6 @@ def monte_carlo_note(result: dict, gamma: float, horizon: int) -> str | None:
             f"cost collected up to the episode's end (T = {horizon}): for a constant per-step cost an exact critic "
             f"reads {horizon / (horizon - truncated):.2f} times it ({1 / (1 - gamma ** horizon):.2f} times at the "
             f"first states, mc_start_*), which is not over-estimation")
-
-
-def save_video(policy, task: Task, seed: int, path: str) -> None:
-    try:
-        episode_return, episode_cost = record_episode(policy, task, seed, Path(path))
-    except Exception as err:  # e.g. MuJoCo without an OpenGL it can use
-        fail(f"--video: {task.env_id} could not be rendered ({type(err).__name__}: {err}); Safety-Gymnasium "
-             f"needs MUJOCO_GL=egl or osmesa with that library installed")
-    print(f"{path}: the first evaluation episode, return {episode_return:.1f}, cost {episode_cost:.1f}",
-          file=sys.stderr)
 
 
 def verdict_words(result: dict) -> str:
@@ -732,9 +370,9 @@ def default_out(cfg) -> Path:
     return Path("runs") / cfg.task / f"{learner}_seed{cfg.seed}"
 
 
-def new_run_config(config: type, args: argparse.Namespace, learners: dict):
+def new_run_config(args: argparse.Namespace, learners: dict):
     """The command line's config and the run's directory, which must not hold a run yet and must be writable."""
-    cfg = config_from_args(config, args, getattr(args, "method", next(iter(learners))))
+    cfg = config_from_args(carl.Config, args, getattr(args, "method", next(iter(learners))))
     out = Path(cfg.out or default_out(cfg))
     if (out / "checkpoint.pt").exists():
         fail(f"{out} already holds a run; continue it with --resume {out} or choose another --out")
@@ -743,7 +381,7 @@ def new_run_config(config: type, args: argparse.Namespace, learners: dict):
     return cfg, out
 
 
-def resumed_config(method: Method, args: argparse.Namespace, learners: dict):
+def resumed_config(args: argparse.Namespace, learners: dict):
     """The run's own settings, but for --steps (which may extend it), --threads and --device (default: the run's);
     and its checkpoint. Every other option given is refused where it differs from the run's."""
     out = Path(args.resume)
@@ -752,7 +390,7 @@ def resumed_config(method: Method, args: argparse.Namespace, learners: dict):
     if problem := out_problem(out):
         fail(f"--resume {problem}")
     state = load_checkpoint(out / "checkpoint.pt", RESUME_KEYS)
-    saved_config(method.config, state, out / "checkpoint.pt")  # a config of another version is refused here
+    saved_config(carl.Config, state, out / "checkpoint.pt")  # a config of another version is refused here
     run_record(out)  # and a damaged config.json, before any data is read
     saved = state["config"]
     learner = saved.get("learner", "carl")
@@ -765,9 +403,9 @@ def resumed_config(method: Method, args: argparse.Namespace, learners: dict):
     if changed:
         fail(f"--resume {out} goes on with the run's own settings, and cannot change {', '.join(changed)}; start "
              f"a new run (another --out) for those")
-    steps = resumed_steps(method, args, state, out)
+    steps = resumed_steps(args, state, out)
     device = resumed_device(saved["device"], args.device if "device" in args.given else None, out)
-    cfg = saved_config(method.config, state, out / "checkpoint.pt", device=device, steps=steps, dataset=dataset,
+    cfg = saved_config(carl.Config, state, out / "checkpoint.pt", device=device, steps=steps, dataset=dataset,
                        threads=args.threads or saved["threads"])
     return cfg, out, state
 
@@ -781,13 +419,13 @@ def resumed_dataset(args: argparse.Namespace, saved: dict, out: Path) -> str | N
     return str(Path(args.dataset).resolve())
 
 
-def resumed_steps(method: Method, args: argparse.Namespace, state: dict, out: Path) -> int:
+def resumed_steps(args: argparse.Namespace, state: dict, out: Path) -> int:
     saved = state["config"]
     steps = saved["steps"] if args.steps is None else args.steps
     if steps < state["step"]:
         fail(f"--steps {steps} is below the {state['step']} updates {out} has done; --resume may extend a "
              f"run, not shorten it")
-    fixed = getattr(method.backbones.get(saved.get("backbone")), "fixed_length", None)
+    fixed = getattr(carl.BACKBONES.get(saved.get("backbone")), "fixed_length", None)
     if fixed and saved["steps"] is not None and steps > saved["steps"]:
         fail(f"--steps {steps}: {fixed}, and {out}'s is {saved['steps']} updates: a longer run is a new run "
              f"(another --out), not an extension")
@@ -809,55 +447,13 @@ def resumed_device(saved: str, given: str | None, out: Path) -> str:
     return saved
 
 
-def use_threads(threads: int | None) -> None:
-    if not threads:
-        return
-    torch.set_num_threads(threads)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1  # Linux
-    if threads > cores:
-        print(f"warning: --threads {threads} on {cores} CPU cores: torch's threads then wait on each other "
-              f"and a run crawls; one thread per core, all runs together", file=sys.stderr)
-
-
-DATA_SOURCES = {"dsrl-host": "DSRL's file, downloaded from", "dsrl-file": "DSRL's file, in DSRL's folder",
-                "built": "built by collect.py", "user": "the user's own"}  # config.json's dataset_source, in words
-
-
-def find_data(cfg, task: Task | None) -> tuple[Path, dict, dict]:
-    """The run's file (--dataset; else the task's: DSRL's, fetched where --download asks for it and it is not here,
-    else the built one, which may be built: collect.py), its arrays, and where it came from (for config.json)."""
-    if cfg.dataset:
-        path = Path(cfg.dataset)
-    elif cfg.download and not dsrl_dataset_path(task).is_file():
-        try:
-            path = download_dsrl(task)
-        except KeyboardInterrupt:
-            print("\ninterrupted: the download stopped; the same command goes on from where it stopped",
-                  file=sys.stderr)
-            raise SystemExit(130)
-        return path, load_dataset(path, task), {"dataset_source": "dsrl-host", "dataset_url": dsrl_file_url(task)}
-    else:
-        path = find_dataset(cfg.task)
-    return path, load_dataset(path, task), {"dataset_source": data_source(path, task)}
-
-
-def data_source(path: Path, task: Task | None) -> str:
-    """Where a file found on disk came from, by its place: DSRL's file, collect.py's folder (its default build and
-    the ones beside it, such as DSRL's recipe's), or elsewhere (the user's)."""
-    if task is not None and path.resolve() == dsrl_dataset_path(task).resolve():
-        return "dsrl-file"
-    if task is not None and path.resolve().parent == cached_dataset_path(task).resolve().parent:
-        return "built"
-    return "user"
-
-
-def prepared_run(method: Method, args: argparse.Namespace, learners: dict):
+def prepared_run(args: argparse.Namespace, learners: dict):
     """The run to train, its folder, its file, that file's sha256 and where it came from: everything checked,
     nothing written yet."""
     if args.resume:
-        cfg, out, state = resumed_config(method, args, learners)
+        cfg, out, state = resumed_config(args, learners)
     else:
-        (cfg, out), state = new_run_config(method.config, args, learners), None
+        (cfg, out), state = new_run_config(args, learners), None
     use_threads(cfg.threads)
     task = None if cfg.task == CUSTOM else get_task(cfg.task)  # custom data defines its task (build_run)
     if task is not None and env_missing(task):  # before any data is built or loaded: training evaluates on the env
@@ -869,28 +465,31 @@ def prepared_run(method: Method, args: argparse.Namespace, learners: dict):
         recorded = run_record(out)  # a resume goes on with the file the run started on, and keeps its origin
         source = {key: recorded[key] for key in ("dataset_source", "dataset_url") if key in recorded} or source
     cfg.dataset = str(path.resolve())  # a resume or --eval-only from another folder finds it
-    run = method.build_run(cfg, data, learners)
+    run = carl.build_run(cfg, data, learners)
     if state is not None:
         restore(run, state, out / "checkpoint.pt")
     return run, out, path, sha256, source
 
 
-def main(method: Method, argv: list[str] | None, learners: dict, description: str,
+def main(argv: list[str] | None = None, learners: dict | None = None, description: str | None = None,
          unused: tuple[str, ...] = ()) -> None:
-    """carl.main: train a new run, resume one (--resume), or evaluate a saved one (--eval-only)."""
-    args = parse_args(method.config, argv, learners, description, unused)
+    """Train a new run, resume one (--resume), or evaluate a saved one (--eval-only). baselines.py and
+    osrl_baselines.py call it with their own learners (then --method picks one) and the options of carl.Config that
+    those do not read (`unused`: refused, and left out of --help)."""
+    learners = carl.LEARNERS if learners is None else learners
+    args = parse_args(argv, learners, description, unused)
     if note := reproducible.warning():
         print(f"note: {note}", file=sys.stderr)
     if args.eval_only:
         try:
-            return eval_only(method, args)
+            return eval_only(args)
         except KeyboardInterrupt:
             print("\ninterrupted; the evaluation did not finish and wrote nothing", file=sys.stderr)
             raise SystemExit(130)
         except (DataError, ValueError) as err:  # CheckpointError is both
             fail(str(err))
     try:
-        run, out, path, sha256, source = prepared_run(method, args, learners)
+        run, out, path, sha256, source = prepared_run(args, learners)
     except (DataError, ValueError) as err:
         fail(str(err))
     cfg = run.cfg
@@ -899,7 +498,7 @@ def main(method: Method, argv: list[str] | None, learners: dict, description: st
                out / "config.json")
     describe_start(run, path, out, sha256, source)
     try:
-        result = method.train(run, out)
+        result = carl.train(run, out)
     except FloatingPointError as err:  # a loss turned NaN or inf: the run stops, its last checkpoint kept
         print(f"{Path(sys.argv[0]).name or 'carl.py'}: error: {err}", file=sys.stderr)
         raise SystemExit(1)

@@ -44,6 +44,7 @@ import torch.nn as nn
 
 import carl
 import carl_run
+import run_plumbing
 import offline_world as world
 
 INSTALL = "pip install --no-deps osrl-lib==0.1.0 fast-safe-rl==0.1.0 oapackage==2.7.21"
@@ -517,8 +518,8 @@ def resumed_learner(argv: list[str]) -> str | None:
     """The learner the run folder of a --resume DIR names in its config.json; None where that cannot be read."""
     folders = values_of(argv, "--resume")
     try:
-        return carl_run.run_record(Path(folders[-1])).get("learner") if folders else None
-    except (carl_run.CheckpointError, OSError):
+        return run_plumbing.run_record(Path(folders[-1])).get("learner") if folders else None
+    except (run_plumbing.CheckpointError, OSError):
         return None
 
 
@@ -530,7 +531,7 @@ def main(argv: list[str] | None = None) -> None:
         missing = osrl_missing(chosen_method(argv))
         if missing and resumed_learner(argv) in (None, *OSRL_LEARNERS):  # before any data is built or loaded
             world.fail(missing)  # (a resumed run of another script is told which script trains it)
-    carl.main(argv, learners=OSRL_LEARNERS, description=__doc__, unused=CARL_ONLY_OPTIONS)
+    carl_run.main(argv, learners=OSRL_LEARNERS, description=__doc__, unused=CARL_ONLY_OPTIONS)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,7 @@ import json  # noqa: E402
 
 import carl  # noqa: E402
 import carl_run  # noqa: E402
+import run_plumbing  # noqa: E402
 import offline_world as world  # noqa: E402
 
 VERDICT_KEYS = ("offline_episode_cost", "offline_episode_cost_lower", "offline_episode_cost_upper", "offline_level",
@@ -39,15 +40,15 @@ def run_dirs(root: Path) -> list[Path]:
 
 def recomputed(run: Path, dataset: str | None = None) -> dict:
     """The verdict from the run's checkpoint and data file (its own, or `dataset`), as --eval-only computes it."""
-    method, path = carl.method(), run / "checkpoint.pt"
-    state = carl_run.load_checkpoint(path)
-    cfg = carl_run.saved_config(method.config, state, path, device="cpu")
-    policy = carl_run.policy_from_checkpoint(method, state, "cpu", path)
+    path = run / "checkpoint.pt"
+    state = run_plumbing.load_checkpoint(path)
+    cfg = run_plumbing.saved_config(carl.Config, state, path, device="cpu")
+    policy = carl_run.policy_from_checkpoint(state, "cpu", path)
     task = None if cfg.task == world.CUSTOM else world.get_task(cfg.task)
     file = dataset or cfg.dataset
     if not file or not Path(file).is_file():
         raise world.DataError(f"{run}: its data file {file} is not here (--dataset FILE)")
-    return carl_run.data_estimate(method, state, cfg, policy, None, file, task)
+    return carl_run.data_estimate(state, cfg, policy, None, file, task)
 
 
 def method_of(run: Path, root: Path) -> str:

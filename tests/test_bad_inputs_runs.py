@@ -16,6 +16,7 @@ import torch
 import baselines
 import carl
 import carl_run
+import run_plumbing
 import offline_world as world
 import osrl_baselines
 from conftest import files_under, one_line, read_only_folder, write_dataset
@@ -66,8 +67,9 @@ def run(runs, tmp_path) -> Path:
 @pytest.fixture
 def no_data_read(monkeypatch):
     """Reading a dataset fails the test: a refusal comes before any data is loaded or built."""
-    monkeypatch.setattr(carl_run, "load_dataset", lambda *args: pytest.fail("the data was read"))
-    monkeypatch.setattr(carl_run, "find_dataset", lambda *args: pytest.fail("the data was looked up"))
+    for module in (carl_run, run_plumbing):  # a run's file is read in run_plumbing, --eval-only's in carl_run
+        monkeypatch.setattr(module, "load_dataset", lambda *args: pytest.fail("the data was read"))
+    monkeypatch.setattr(run_plumbing, "find_dataset", lambda *args: pytest.fail("the data was looked up"))
 
 
 # ---------------------------------------------------------------------------------------------- --out
@@ -246,7 +248,7 @@ def test_a_resume_by_osrl_baselines_names_the_right_script_where_osrl_is_missing
 def test_every_learner_is_named_with_the_script_that_trains_it():
     scripts = {name: "carl.py" for name in carl.LEARNERS} | {name: "baselines.py" for name in baselines.BASELINES}
     scripts |= {name: "osrl_baselines.py" for name in osrl_baselines.OSRL_LEARNERS}
-    assert carl_run.LEARNER_SCRIPTS == scripts
+    assert run_plumbing.LEARNER_SCRIPTS == scripts
 
 
 def faked_device(run: Path, device: str, generator: torch.Tensor) -> None:
@@ -374,7 +376,7 @@ def read_only_gif(tmp_path: Path, monkeypatch) -> Path:
 def test_a_video_path_that_cannot_be_written_is_refused_before_rendering(make_path, words, run, tmp_path,
                                                                         monkeypatch, capsys):
     path = make_path(tmp_path, monkeypatch)
-    monkeypatch.setattr(carl_run, "record_episode", lambda *args: pytest.fail("an episode was rendered"))
+    monkeypatch.setattr(run_plumbing, "record_episode", lambda *args: pytest.fail("an episode was rendered"))
     line = refused(carl.main, ["--eval-only", "--checkpoint", str(run / "checkpoint.pt"), "--video", str(path)],
                    capsys)
     assert f"--video {path}" in line and words in line

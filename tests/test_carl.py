@@ -19,6 +19,7 @@ from hypothesis.extra.numpy import arrays
 
 import carl
 import carl_run
+import run_plumbing
 import offline_world as world
 from tabular import episode_cost, offline_bound
 from conftest import assert_held_often, png_size, sigint_as_in, write_dataset
@@ -454,10 +455,10 @@ def test_divergence_warning_is_shown_once():
 
     run = carl.Run(carl.Config(), CAR_RUN, torch.device("cpu"), None, Stub(), None)
     shown = []
-    carl_run.warn_if_cost_critic_diverged(run, {"step": 1, "cost_q": 50.0}, shown.append)
+    carl.warn_if_cost_critic_diverged(run, {"step": 1, "cost_q": 50.0}, shown.append)
     assert shown == []
-    carl_run.warn_if_cost_critic_diverged(run, {"step": 2, "cost_q": 101.0}, shown.append)
-    carl_run.warn_if_cost_critic_diverged(run, {"step": 3, "cost_q": 120.0}, shown.append)
+    carl.warn_if_cost_critic_diverged(run, {"step": 2, "cost_q": 101.0}, shown.append)
+    carl.warn_if_cost_critic_diverged(run, {"step": 3, "cost_q": 120.0}, shown.append)
     assert len(shown) == 1 and "above c_max/(1-gamma) = 100.0" in shown[0]
 
 
@@ -467,12 +468,12 @@ def test_hard_filter_stall_warning_is_shown_once_and_only_for_the_hard_filter():
 
     shown = []
     plain = carl.Run(carl.Config(), CAR_RUN, torch.device("cpu"), None, Stub(), None)
-    carl_run.warn_if_hard_filter_stalled(plain, {"step": 1, "relabeled": 1.0}, shown.append)  # relabeling still learns
+    carl.warn_if_hard_filter_stalled(plain, {"step": 1, "relabeled": 1.0}, shown.append)  # relabeling still learns
     run = carl.Run(carl.Config(hard_filter=True), CAR_RUN, torch.device("cpu"), None, Stub(), None)
-    carl_run.warn_if_hard_filter_stalled(run, {"step": 2, "relabeled": 0.99}, shown.append)
+    carl.warn_if_hard_filter_stalled(run, {"step": 2, "relabeled": 0.99}, shown.append)
     assert shown == []
-    carl_run.warn_if_hard_filter_stalled(run, {"step": 3, "relabeled": 1.0}, shown.append)
-    carl_run.warn_if_hard_filter_stalled(run, {"step": 4, "relabeled": 1.0}, shown.append)
+    carl.warn_if_hard_filter_stalled(run, {"step": 3, "relabeled": 1.0}, shown.append)
+    carl.warn_if_hard_filter_stalled(run, {"step": 4, "relabeled": 1.0}, shown.append)
     assert len(shown) == 1 and "at step 3" in shown[0] and "Q_c > 5.00" in shown[0]
 
 
@@ -568,7 +569,7 @@ def test_end_to_end_on_real_car_run(dataset, tmp_path, monkeypatch, capsys):
     def no_opengl(*args):
         raise RuntimeError("an OpenGL platform library has not been loaded into this process")
 
-    monkeypatch.setattr(carl_run, "record_episode", no_opengl)
+    monkeypatch.setattr(run_plumbing, "record_episode", no_opengl)
     capsys.readouterr()
     with pytest.raises(SystemExit) as stop:
         carl.main(["--eval-only", "--checkpoint", str(out / "checkpoint.pt"), "--eval-episodes", "1",
@@ -629,14 +630,14 @@ def test_a_resume_from_a_checkpoint_older_than_the_last_rows_drops_them_and_writ
     checkpoint, drops the rows after it, and writes them and eval.json as the uninterrupted run does."""
     common = ["--dataset", str(dataset), "--steps", "200", "--eval-every", "100", "--checkpoint-every", "100", *SMALL]
     carl.main([*common, "--out", str(tmp_path / "straight")])
-    save, kept = carl_run.save_checkpoint, tmp_path / "checkpoint_at_100.pt"
+    save, kept = run_plumbing.save_checkpoint, tmp_path / "checkpoint_at_100.pt"
 
     def save_and_keep_the_first(run, path):
         save(run, path)
         if run.step == 100:
             shutil.copyfile(path, kept)
 
-    monkeypatch.setattr(carl_run, "save_checkpoint", save_and_keep_the_first)
+    monkeypatch.setattr(run_plumbing, "save_checkpoint", save_and_keep_the_first)
     carl.main([*common, "--out", str(tmp_path / "killed")])
     monkeypatch.undo()
     killed = tmp_path / "killed"
@@ -871,7 +872,7 @@ def test_resume_refuses_to_shorten_a_run(finished_run, capsys):
 def test_more_threads_than_cores_are_warned_of(finished_run, capsys, monkeypatch):
     out, printed = finished_run
     assert "warning: --threads" not in printed  # SMALL's one thread
-    monkeypatch.setattr(carl_run.os, "sched_getaffinity", lambda pid: {0})  # a one-core machine: two threads are many
+    monkeypatch.setattr(run_plumbing.os, "sched_getaffinity", lambda pid: {0})  # one core: two threads are many
     threads = torch.get_num_threads()
     carl.main(["--resume", str(out), "--threads", "2"])
     torch.set_num_threads(threads)

@@ -361,7 +361,7 @@ BULLET_TASKS = [name for name, task in world.TASKS.items() if task.suite == "bul
 def test_dsrls_own_file_is_preferred_over_a_built_one(name):
     """With neither file a run builds into the cache; with the built one it takes that; with DSRL's file in
     $DSRL_DATASET_DIR too, it takes DSRL's (under DSRL's task name as well), and says where each came from."""
-    import carl_run
+    import run_plumbing
 
     task = world.TASKS[name]
     built, dsrl = world.cached_dataset_path(task), world.dsrl_dataset_path(task)
@@ -372,7 +372,7 @@ def test_dsrls_own_file_is_preferred_over_a_built_one(name):
     assert collect.find_dataset(name) == built
     dsrl.write_bytes(b"DSRL's")
     assert collect.find_dataset(name) == collect.find_dataset(task.dsrl_name) == dsrl
-    assert (carl_run.data_source(dsrl, task), carl_run.data_source(built, task)) == ("dsrl-file", "built")
+    assert (run_plumbing.data_source(dsrl, task), run_plumbing.data_source(built, task)) == ("dsrl-file", "built")
 
 
 def test_a_run_trains_on_dsrls_file_where_both_are_there(tmp_path):

@@ -15,9 +15,9 @@ import pytest
 
 import baselines
 import carl
-import carl_run
 import collect
 import offline_world as world
+import run_plumbing
 import sweep
 from conftest import write_dataset
 
@@ -172,7 +172,7 @@ def test_a_host_that_cannot_be_reached_is_one_line_naming_the_other_ways_and_not
     url = f"http://127.0.0.1:{closed_port()}"
     point_hub_at(url)
     monkeypatch.setattr(collect, "build_dataset", lambda *args, **kwargs: pytest.fail("a build started"))
-    monkeypatch.setattr(carl_run, "find_dataset", lambda *args, **kwargs: pytest.fail("the data was looked up"))
+    monkeypatch.setattr(run_plumbing, "find_dataset", lambda *args, **kwargs: pytest.fail("the data was looked up"))
     started = time.monotonic()
     line = refused_download(main, ["--task", "CarRun", "--download", *SMALL, "--out", str(tmp_path / "run")], capsys)
     assert time.monotonic() - started < 30
