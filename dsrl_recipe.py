@@ -27,11 +27,9 @@ import contextlib
 import csv
 import gzip
 import importlib
-import importlib.util
 import io
 import pickle
 import random
-import sys
 import types
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -117,32 +115,16 @@ def recipe_for(task_name: str, epochs: int | None = None, step_per_epoch: int | 
 # ----------------------------------------------------------------------------------------------
 # FSRL's pieces
 # ----------------------------------------------------------------------------------------------
-def _wandb_stand_in() -> types.ModuleType:
-    """`import wandb` for fsrl.utils, which imports it at module level; only FSRL's WandbLogger uses it."""
-    module = types.ModuleType("wandb", "a stand-in: wandb is not installed")
-
-    def unavailable(*args, **kwargs):
-        raise RuntimeError("wandb is not installed")
-
-    module.run, module.init, module.log = None, unavailable, unavailable
-    return module
-
-
 def import_fsrl() -> types.ModuleType:
     """fsrl (with fsrl.policy, fsrl.data and fsrl.trainer loaded), or ImportError naming how to install it."""
-    stand_in = importlib.util.find_spec("wandb") is None and "wandb" not in sys.modules
-    if stand_in:
-        sys.modules["wandb"] = _wandb_stand_in()
     try:
-        for name in ("fsrl.policy", "fsrl.data", "fsrl.trainer", "fsrl.utils"):
-            importlib.import_module(name)
-        return importlib.import_module("fsrl")
+        with world.wandb_or_stand_in():
+            for name in ("fsrl.policy", "fsrl.data", "fsrl.trainer", "fsrl.utils"):
+                importlib.import_module(name)
+            return importlib.import_module("fsrl")
     except ImportError as err:
         raise ImportError(f"DSRL's recipe needs FSRL ({err}); install it with the README's second install line") \
             from err
-    finally:
-        if stand_in:
-            sys.modules.pop("wandb", None)
 
 
 def build_policy(env, recipe: Recipe):

@@ -21,11 +21,13 @@ import contextlib
 import csv
 import dataclasses
 import hashlib
+import importlib.util
 import json
 import os
 import shutil
 import signal
 import sys
+import types
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
@@ -729,6 +731,32 @@ def fail(message: str, prog: str | None = None) -> None:
     """One line on stderr, named after the program (default: the running script), and exit status 2."""
     print(f"{prog or Path(sys.argv[0]).name or 'carl.py'}: error: {message}", file=sys.stderr)
     raise SystemExit(2)
+
+
+def wandb_stand_in() -> types.ModuleType:
+    """What `import wandb` gives FSRL's fsrl.utils (imported by FSRL's agents and every osrl.algorithms module) when
+    wandb is not installed: only FSRL's WandbLogger uses it, and this project logs to progress.csv itself."""
+    module = types.ModuleType("wandb", "a stand-in: wandb is not installed")
+
+    def unavailable(*args, **kwargs):
+        raise RuntimeError("wandb is not installed (this project logs to progress.csv)")
+
+    module.run, module.init, module.log = None, unavailable, unavailable
+    return module
+
+
+@contextlib.contextmanager
+def wandb_or_stand_in():
+    """Inside the block, `import wandb` works: the real one where it is installed, else wandb_stand_in, which is
+    gone from sys.modules again after the block (so a later real install is not shadowed)."""
+    stand_in = importlib.util.find_spec("wandb") is None and "wandb" not in sys.modules
+    if stand_in:
+        sys.modules["wandb"] = wandb_stand_in()
+    try:
+        yield
+    finally:
+        if stand_in:
+            sys.modules.pop("wandb", None)
 
 
 def update_lagrange(lagrange: float, mean_cost: float, limit: float, lr: float, cap: float) -> float:

@@ -107,30 +107,11 @@ CDT_COST_WEIGHT = lambda cost: 70 - cost  # noqa: E731  train_cdt.py's cost_tran
 
 
 # ---------------------------------------------------------------------------------------------- importing OSRL
-def wandb_stand_in() -> types.ModuleType:
-    """What `import wandb` gives fsrl.utils (imported by every osrl.algorithms module) when wandb is not installed:
-    only fsrl's WandbLogger uses it, and this file logs to progress.csv through its own logger."""
-    module = types.ModuleType("wandb", "osrl_baselines.py's stand-in: wandb is not installed")
-
-    def unavailable(*args, **kwargs):
-        raise RuntimeError("wandb is not installed (osrl_baselines.py logs to progress.csv)")
-
-    module.run, module.init, module.log = None, unavailable, unavailable
-    return module
-
-
 def import_osrl() -> types.ModuleType:
     """osrl.algorithms, or ImportError. A wandb stand-in is in sys.modules only during the import (when wandb is
     not installed), and osrl's import-time notice that oapackage is missing goes to stderr, not stdout."""
-    stand_in = importlib.util.find_spec("wandb") is None and "wandb" not in sys.modules
-    if stand_in:
-        sys.modules["wandb"] = wandb_stand_in()
-    try:
-        with contextlib.redirect_stdout(sys.stderr):
-            return importlib.import_module("osrl.algorithms")
-    finally:
-        if stand_in:
-            sys.modules.pop("wandb", None)
+    with world.wandb_or_stand_in(), contextlib.redirect_stdout(sys.stderr):
+        return importlib.import_module("osrl.algorithms")
 
 
 def osrl_missing(method: str) -> str | None:

@@ -74,7 +74,7 @@ def test_missing_osrl_in_a_factory_is_a_value_error(monkeypatch, dataset):
 
 
 def test_wandb_stand_in_refuses_to_log():
-    stand_in = osrl_baselines.wandb_stand_in()
+    stand_in = osrl_baselines.world.wandb_stand_in()
     assert stand_in.run is None
     with pytest.raises(RuntimeError, match="wandb is not installed"):
         stand_in.init(project="x")
@@ -86,7 +86,7 @@ def test_wandb_stand_in_is_gone_after_the_import():
         pytest.skip("wandb is installed: no stand-in is used")
     osrl_baselines.import_osrl()
     assert "wandb" not in sys.modules
-    assert sys.modules["fsrl.utils.logger.wandb_logger"].wandb.__doc__.startswith("osrl_baselines.py's stand-in")
+    assert sys.modules["fsrl.utils.logger.wandb_logger"].wandb.__doc__.startswith("a stand-in")
 
 
 @pytest.mark.parametrize("option", [["--hard-filter"], ["--lr", "1e-3"], ["--backbone-updates", "2"],
