@@ -16,10 +16,11 @@ TrajectoryBuffer. This module runs the same pieces with DSRL's per-task settings
   episodes and thins itself on its grid once it holds 1.5 times its size, as in DSRL.
 
 Departures, each for this machine: the 10 training envs step in one process (tianshou's DummyVectorEnv, the same
-episodes as DSRL's ShmemVectorEnv, without 10 processes on 2 cores); each env is seeded once from the build's seed
-(DSRL's are not seeded, so its builds differ run to run); the run checkpoints every `checkpoint_every` epochs and
-resumes from there; `epochs` below DSRL's shrinks the schedule in proportion. Post-processing (the cost-max filter
-and the grid) is collect.py's, as for every build.
+episodes as DSRL's ShmemVectorEnv, without 10 processes on 2 cores); the envs are made anew at each epoch, seeded
+from (seed, epoch) (DSRL's are not seeded, so its builds differ run to run), so that the run, which checkpoints
+every `checkpoint_every` epochs, resumes to the same bytes (Learner says why); FSRL's set_extra_state does not
+restore the Lagrange multiplier, so the checkpoint saves it itself; `epochs` below DSRL's shrinks the schedule in
+proportion. Post-processing (the cost-max filter and the grid) is collect.py's, as for every build.
 """
 from __future__ import annotations
 
