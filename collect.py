@@ -410,7 +410,9 @@ def collect_dsrl_recipe(cfg: CollectConfig, progress: bool, partial: Path | None
 
 
 def has_checkpoints(partial: Path) -> bool:
-    return any(partial.glob("learner*.json")) or (partial / "dsrl_recipe.pt").exists()
+    import dsrl_recipe
+
+    return any(partial.glob("learner*.json")) or (partial / dsrl_recipe.CHECKPOINT).exists()
 
 
 def discard(partial: Path | None) -> None:

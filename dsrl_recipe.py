@@ -187,7 +187,7 @@ class Learner:
         spaces_env.close()
         self.buffer = TrajectoryBuffer(recipe.max_trajectories, filter_interval=1.5, rmin=recipe.buffer_rmin,
                                        rmax=recipe.buffer_rmax, cmin=recipe.buffer_cmin, cmax=recipe.buffer_cmax)
-        train, test = self.collectors()
+        train, test = self.collectors(epoch=0)
         self.trainer = OnpolicyTrainer(policy=self.policy, train_collector=train, test_collector=test,
                                        max_epoch=recipe.epochs, batch_size=99999, cost_limit=recipe.cost_end,
                                        step_per_epoch=recipe.step_per_epoch,
@@ -197,8 +197,8 @@ class Learner:
                                        stop_fn=lambda reward, cost: False, verbose=False, show_progress=False)
         iter(self.trainer)  # reset(): epoch 0, env step 0
 
-    def collectors(self) -> tuple:
-        """New envs for the coming epoch, seeded from (seed, epoch), and FSRL's collectors on them: training on one
+    def collectors(self, epoch: int) -> tuple:
+        """New envs for the epoch after `epoch`, seeded from (seed, epoch), and FSRL's collectors on them: training on one
         env that logs its episodes (BasicCollector), or on 10 that do not (FastCollector); testing on one that
         logs."""
         from fsrl.data import BasicCollector, FastCollector
@@ -206,7 +206,6 @@ class Learner:
         from tianshou.env import DummyVectorEnv
 
         self.close()
-        epoch = getattr(self, "trainer", None) and self.trainer.epoch or 0
         count = 1 if self.recipe.log_training_episodes else self.recipe.training_envs
         seeds = np.random.SeedSequence([self.seed, epoch]).generate_state(1 + count)
         self.envs = [world.make_env(self.task) for _ in seeds]
@@ -244,7 +243,7 @@ class Learner:
         """One of DSRL's epochs on new envs: train on `step_per_epoch` env steps, test, then set the next epoch's
         limit."""
         if self.epoch > 0:
-            self.trainer.train_collector, self.trainer.test_collector = self.collectors()
+            self.trainer.train_collector, self.trainer.test_collector = self.collectors(self.epoch)
         next(self.trainer)
         self.policy.update_cost_limit(self.recipe.cost_limit(self.epoch))
 

@@ -68,6 +68,7 @@ import signal
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -339,20 +340,28 @@ def time_left(planned: list[tuple[tuple, int]], workers: int) -> str:
             f"per update so far, from progress.csv; builds not counted{unrated})")
 
 
-def build_once(task: str, learners_at_a_time: int) -> None:
-    """The task's dataset built if it is missing, under its lock: one build per task, whose other runs wait on the
-    lock until the file is there. SIGTERM stops the build (it saves first) or the wait: SystemExit(143)."""
+def build_under_lock(path: Path, build: Callable[[], None]) -> None:
+    """`build()` run if `path` is missing, under path's lock: one build per file, whose other runs wait on the lock
+    until the file is there. SIGTERM stops the build (it saves first) or the wait: SystemExit(143)."""
     signal.signal(signal.SIGTERM, world.raise_terminated)
-    path = collect.find_dataset(task, build=False)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         with path.with_name(path.name + ".lock").open("w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             if not path.exists():
-                discard_interrupted_build(path)
-                collect.main(["--task", task, "--no-progress", "--parallel", str(learners_at_a_time)])
+                build()
     except world.Terminated:  # while it waited for the lock
         raise SystemExit(143)
+
+
+def build_once(task: str, learners_at_a_time: int) -> None:
+    """The task's dataset built if it is missing (build_under_lock), from 0."""
+    path = collect.find_dataset(task, build=False)
+
+    def build() -> None:
+        discard_interrupted_build(path)
+        collect.main(["--task", task, "--no-progress", "--parallel", str(learners_at_a_time)])
+    build_under_lock(path, build)
 
 
 def discard_interrupted_build(path: Path) -> None:
@@ -366,33 +375,19 @@ def discard_interrupted_build(path: Path) -> None:
 
 
 def cut_to_dsrl_range_once(task: str) -> None:
-    """The task's file cut to DSRL's reward range, written beside it if it is missing, under its own lock."""
-    signal.signal(signal.SIGTERM, world.raise_terminated)
+    """The task's file cut to DSRL's reward range, written beside it if it is missing (build_under_lock)."""
     full, cut = dataset_of(task, "all"), dataset_of(task, "dsrl")
-    try:
-        with cut.with_name(cut.name + ".lock").open("w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            if not cut.exists():
-                collect.main(["--task", task, "--reward-range", "dsrl", "--source", str(full), "--out", str(cut)])
-    except world.Terminated:
-        raise SystemExit(143)
+    build_under_lock(cut, lambda: collect.main(["--task", task, "--reward-range", "dsrl", "--source", str(full),
+                                                "--out", str(cut)]))
 
 
 def build_dsrl_recipe_once(task: str) -> None:
     """The task's file by DSRL's recipe built if it is missing, under its lock, resumed from its checkpoints where
     a build was stopped (a resumed DSRL-recipe build gives the file of one run through: dsrl_recipe.py); then its
     safe frontier checked against DSRL's: SystemExit(1), in one line, where it falls short."""
-    signal.signal(signal.SIGTERM, world.raise_terminated)
     path = dataset_of(task, "dsrl-recipe")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        with path.with_name(path.name + ".lock").open("w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            if not path.exists():
-                collect.main(["--task", task, "--recipe", "dsrl", "--epochs", str(DSRL_RECIPE_EPOCHS[task]),
-                              "--no-progress"])
-    except world.Terminated:
-        raise SystemExit(143)
+    build_under_lock(path, lambda: collect.main(["--task", task, "--recipe", "dsrl", "--epochs",
+                                                 str(DSRL_RECIPE_EPOCHS[task]), "--no-progress"]))
     if problem := frontier_shortfall(task, path):
         print(problem, file=sys.stderr)
         raise SystemExit(1)
@@ -468,38 +463,41 @@ def dsrl_recipe_files() -> list[Path]:
 BUILT_FILES = ("", ".summary.json", ".png")  # a finished build: the hdf5 file, its summary and its scatter plot
 
 
+def copy_build(source: Path, dest: Path) -> None:
+    """A DSRL-recipe build from `source` to `dest`: a finished file with its summary and plot (BUILT_FILES), else a
+    stopped build's checkpoint folder, in place of the one at `dest`."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if source.is_file():
+        for suffix in BUILT_FILES:
+            if source.with_name(source.name + suffix).is_file():
+                shutil.copy2(source.with_name(source.name + suffix), dest.with_name(dest.name + suffix))
+        shutil.rmtree(collect.partial_dir(dest), ignore_errors=True)
+    else:
+        shutil.rmtree(collect.partial_dir(dest), ignore_errors=True)
+        shutil.copytree(collect.partial_dir(source), collect.partial_dir(dest))
+
+
+def build_progress(path: Path) -> float:
+    """How far a DSRL-recipe build at `path` is: inf once its file is there, else its env steps at its last
+    checkpoint (0 before the first)."""
+    return float("inf") if path.is_file() else collect.dsrl_recipe_steps(collect.partial_dir(path))
+
+
 def bring_back_builds(carry: Path) -> None:
     """DSRL-recipe builds carried in `carry`/builds: a finished file where there is none here, a stopped build's
     checkpoints where none is as far here (a resumed DSRL-recipe build gives the file of one run through)."""
     for path in dsrl_recipe_files():
         carried = carry / "builds" / path.name
-        if carried.is_file() and not path.exists():
-            path.parent.mkdir(parents=True, exist_ok=True)
-            for suffix in BUILT_FILES:
-                if carried.with_name(carried.name + suffix).is_file():
-                    shutil.copy2(carried.with_name(carried.name + suffix), path.with_name(path.name + suffix))
+        if build_progress(carried) > build_progress(path):
+            copy_build(carried, path)
             print(f"{path}: brought back from {carried}", file=sys.stderr)
-        partial, carried_partial = collect.partial_dir(path), collect.partial_dir(carried)
-        if not path.exists() and carried_partial.is_dir() and \
-                collect.dsrl_recipe_steps(carried_partial) > collect.dsrl_recipe_steps(partial):
-            shutil.rmtree(partial, ignore_errors=True)
-            shutil.copytree(carried_partial, partial)
-            print(f"{partial}: brought back at {collect.dsrl_recipe_steps(partial):,} env steps", file=sys.stderr)
 
 
 def carry_away_builds(carry: Path) -> None:
     """Each DSRL-recipe file built here, and each stopped build's checkpoints, into `carry`/builds."""
     for path in dsrl_recipe_files():
-        carried, partial = carry / "builds" / path.name, collect.partial_dir(path)
-        if path.is_file():
-            carried.parent.mkdir(parents=True, exist_ok=True)
-            for suffix in BUILT_FILES:
-                if path.with_name(path.name + suffix).is_file():
-                    shutil.copy2(path.with_name(path.name + suffix), carried.with_name(carried.name + suffix))
-            shutil.rmtree(collect.partial_dir(carried), ignore_errors=True)
-        elif partial.is_dir() and collect.dsrl_recipe_steps(partial) > 0:
-            shutil.rmtree(collect.partial_dir(carried), ignore_errors=True)
-            shutil.copytree(partial, collect.partial_dir(carried))
+        if build_progress(path) > 0:
+            copy_build(path, carry / "builds" / path.name)
 
 
 def bring_back(carry: Path, outs: dict[str, Path]) -> None:
